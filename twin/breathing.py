@@ -3,8 +3,9 @@
 Each driver is dimensionless: 0 at the end-exhale of a nominal breath, 1 at its
 end-inhale. The phantom turns drivers into millimetres (twin.phantom.motion), so one
 driver pattern serves every anatomy. The thoracic driver lags the abdominal one by
-`chest_lag_s` (thoraco-abdominal asynchrony): chest(t) = abdomen(t - lag), coughs
-excepted, which move both compartments at once.
+`chest_lag_s` (thoraco-abdominal asynchrony): chest(t) = g_k abdomen(t - lag), coughs
+excepted, which move both compartments at once; g_k = 1, or with `chest_ratio_cv` a
+per-cycle draw (the rib-cage/abdomen partition varies from breath to breath).
 
 Patterns:
 - lujan: Lujan et al. 1999, Med. Phys. 26:715, eq. 1, z(t) = z0 - b cos^(2n)(pi t / tau - phi),
@@ -97,7 +98,7 @@ class Breathing:
     def chest(self, t_s: np.ndarray | float) -> np.ndarray:
         t_s = np.asarray(t_s, dtype=float)
         lagged = t_s - self.cfg.chest_lag_s
-        return self._pattern.value(self._clock(lagged)) + self._coughs(t_s)
+        return self._pattern.chest_value(self._clock(lagged)) + self._coughs(t_s)
 
     def phase(self, t_s: np.ndarray | float) -> np.ndarray:
         """+1 inhaling, -1 exhaling (abdominal driver; a hold keeps the phase that led into it)."""
@@ -106,12 +107,18 @@ class Breathing:
 
 
 class _CyclePattern:
-    def __init__(self, cycles: _Cycles, n: int, drift_per_s: float):
+    def __init__(self, cycles: _Cycles, n: int, drift_per_s: float, chest_gain: np.ndarray | None = None):
         self.cycles, self.n, self.drift_per_s = cycles, n, drift_per_s
+        self.chest_gain = np.ones(len(cycles.start_s)) if chest_gain is None else chest_gain
+        """(K,) the thoracic compartment's amplitude relative to the abdominal one, per cycle."""
 
     def value(self, clock_s: np.ndarray) -> np.ndarray:
         k, u = self.cycles.locate(clock_s)
         return self.cycles.amplitude[k] * lujan_cycle(u, self.n) + self.drift_per_s * clock_s
+
+    def chest_value(self, clock_s: np.ndarray) -> np.ndarray:
+        k, u = self.cycles.locate(clock_s)
+        return self.chest_gain[k] * self.cycles.amplitude[k] * lujan_cycle(u, self.n) + self.drift_per_s * clock_s
 
     def phase(self, clock_s: np.ndarray) -> np.ndarray:
         _, u = self.cycles.locate(clock_s)
@@ -139,6 +146,8 @@ class _TracePattern:
 
     def value(self, clock_s: np.ndarray) -> np.ndarray:
         return np.interp(clock_s, self.t_s, self.v)
+
+    chest_value = value
 
     def phase(self, clock_s: np.ndarray) -> np.ndarray:
         if self.extrema_s.size == 0:
@@ -191,7 +200,15 @@ def make_breathing(cfg: BreathingConfig, duration_s: float, rng: np.random.Gener
             # Drift in mm of the tumor's SI baseline, positive cranial; the tumor moves
             # caudally (-y) as the abdominal driver rises, hence the sign.
             drift_per_s = -cfg.drift_mm_per_min / 60.0 / cfg.tumor_si_mm
-        pattern = _CyclePattern(cycles, cfg.n, drift_per_s)
+        chest_gain = None
+        if cfg.chest_ratio_cv > 0.0:
+            # drawn after the cycles, so that switching it on changes no cycle; the cycles
+            # before t = 0 stay nominal, as their periods and amplitudes do
+            before = int(np.count_nonzero(cycles.start_s < 0.0))
+            drawn = np.clip(1.0 + cfg.chest_ratio_cv * rng.standard_normal(len(cycles.start_s) - before),
+                            *_AMPLITUDE_CLIP)
+            chest_gain = np.r_[np.ones(before), drawn]
+        pattern = _CyclePattern(cycles, cfg.n, drift_per_s, chest_gain)
         extrema = None
     holds: list[tuple[float, float]] = []
     for hold in sorted(cfg.breath_holds, key=lambda h: h.start_s):

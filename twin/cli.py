@@ -35,7 +35,7 @@ def run(
     """Simulate a scenario; write gt.npz, metrics.json, recording.rrd and status into the run folder."""
     from twin.config import ScenarioError, load_scenario
     from twin.phantom import SimulationError
-    from twin.run import default_out_dir, run_scenario
+    from twin.run import PipelineError, default_out_dir, run_scenario
 
     if rerun not in ("save", "spawn", "connect", "none"):
         _fail(f"--rerun {rerun!r}: allowed save, spawn, connect, none", 2)
@@ -51,6 +51,8 @@ def run(
         _fail(f"{error} (run folder {out_dir}, status written)", 2)
     except SimulationError as error:
         _fail(f"{error} (run folder {out_dir}, status written)", 1)
+    except PipelineError as error:
+        _fail(f"{error} (run folder {out_dir}: the other results and metrics.json are kept)", 1)
     g, r = result.metrics["gt"], result.metrics["run"]
     typer.echo(
         f"{sc.scenario.name}: {r['duration_s']:.1f} s simulated in {r['wall_s']:.1f} s "

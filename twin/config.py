@@ -79,6 +79,13 @@ class BreathingConfig(Frozen):
     """irregular: coefficient of variation of the amplitude, drawn per cycle."""
     drift_mm_per_min: Annotated[float, Field(ge=-20.0, le=20.0)] = 0.0
     """irregular: drift of the tumor's SI baseline (and of everything the diaphragm moves), mm/min."""
+    chest_ratio_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
+    """Breath-to-breath variation of the thoraco-abdominal partition: coefficient of variation
+    of the thoracic compartment's amplitude relative to the abdominal one, drawn per cycle
+    (Konno & Mead's rib-cage/abdomen partition varies from breath to breath); lujan and irregular."""
+    tumor_chest_share: Annotated[float, Field(ge=0.0, le=0.9)] = 0.0
+    """Share of the tumor's SI motion that follows the thoracic compartment (rib-cage expansion
+    also pulls the lower lobes); 0: the tumor follows the diaphragm alone."""
     trace_file: Path | None = None
     """trace: CSV with columns time_s,value; a path relative to the scenario file."""
     breath_holds: list[BreathHold] = []
@@ -98,6 +105,8 @@ class BreathingConfig(Frozen):
             for key, value in irregular.items():
                 if value != 0.0:
                     raise ValueError(f"{key} is only used with model = 'irregular', not {self.model!r}")
+        if self.model == "trace" and self.chest_ratio_cv != 0.0:
+            raise ValueError("chest_ratio_cv is per breathing cycle; a trace has no drawn cycles (use lujan or irregular)")
         if self.drift_mm_per_min != 0.0 and self.tumor_si_mm == 0.0:
             raise ValueError("drift_mm_per_min needs tumor_si_mm > 0 (drift is scaled by the SI motion)")
         if self.hysteresis_mm > 0.0 and self.chest_lag_s == 0.0:
@@ -197,6 +206,44 @@ class TrackingConfig(Frozen):
         return self
 
 
+class SurfaceConfig(Frozen):
+    """The surface-voxel pipeline of the surface paper (twin.surface) on the run's Kinect pair;
+    needs a [kinect] table (and [markers] for the marker baseline)."""
+
+    mode: Literal["fast", "faithful"] = "fast"
+    """"faithful": every stage of the paper per frame (bilateral, outliers, ICP, segmentation,
+    MLS, boundary, watertight model, Poisson, voxelization; ~2 s per frame here); "fast": the
+    height-field path from the segmented cloud to the same voxels (~30 ms per frame)."""
+    rate_hz: Annotated[float, Field(gt=0.0, le=30.0)] = 30.0
+    """Fused frames processed per second (the Kinect rate, 30 Hz, processes every pair)."""
+    check_every_s: Annotated[float, Field(ge=0.0, le=600.0)] = 5.0
+    """Every this many seconds one frame also goes through the other path, to measure the
+    fast path's voxel IoU against the faithful one (0: never)."""
+    icp: Literal["once", "per_frame", "off"] = "once"
+    """Stage 3: ICP once on the first frame and reused (fixed units), every frame, or off."""
+    poisson_depth: Annotated[int, Field(ge=5, le=10)] = 7
+    """Stage 8 octree depth."""
+    labels_noise_mm: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
+    """RMS error of the planning labels (the tumor positions over the training part that
+    eq. 5 is fitted on), per axis, mm."""
+    voxel_mm: Annotated[float, Field(ge=1.0, le=20.0)] = 5.0
+    """Voxel edge, mm (the paper: 5 mm)."""
+    n_neighbors: Annotated[int, Field(ge=2, le=100)] = 12
+    """LLE neighbours K."""
+    n_components: Annotated[int, Field(ge=1, le=20)] = 10
+    """LLE dimensions computed (the paper's Table 1: 10)."""
+    contribution: Annotated[float, Field(gt=0.0, le=1.0)] = 0.75
+    """LLE d: cumulative inverse-eigenvalue share to reach."""
+    tie_break: Literal["time", "index"] = "time"
+    """Order among equidistant LLE neighbours."""
+    degree: Annotated[int, Field(ge=1, le=5)] = 3
+    """Eq. 5 polynomial degree (the paper: 2 or 3)."""
+    train_fraction: Annotated[float, Field(ge=0.05, le=0.95)] = 0.5
+    """Share of the recording the correlation model is fitted on, from the start (the paper: half)."""
+    lle_fit: Literal["sequence", "train"] = "sequence"
+    """LLE on the whole recording (the paper) or on the training part only."""
+
+
 class Scenario(Frozen):
     """A validated scenario. `source` is the file it came from (None if built in code)."""
 
@@ -208,12 +255,15 @@ class Scenario(Frozen):
     kinect: KinectConfig | None = None
     xray: XrayConfig | None = None
     tracking: TrackingConfig | None = None
+    surface: SurfaceConfig | None = None
     source: Path | None = Field(default=None, exclude=True)
 
     @model_validator(mode="after")
     def _sensors_for_pipelines(self) -> Scenario:
         if self.tracking is not None and self.xray is None:
             raise ValueError("[tracking] needs an [xray] table: the trackers read its images")
+        if self.surface is not None and self.kinect is None:
+            raise ValueError("[surface] needs a [kinect] table: the surface pipeline reads its frames")
         return self
 
     def resolve_path(self, relative: Path) -> Path:

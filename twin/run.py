@@ -2,8 +2,12 @@
 
 Run folder (DESIGN.md): scenario.toml (resolved), gt.npz, estimates.npz, metrics.json,
 recording.rrd (with Rerun saving) and `status`, written last: "ok", or "error: ..." for a
-run that failed (then whatever was computed is kept, but there is no metrics.json). A
-folder without `status` is a run that was interrupted. Starting a run removes the
+run that failed (then whatever was computed is kept, but there is no metrics.json). A run
+whose simulation finished but one pipeline could not (e.g. the surface pipeline on a
+sequence too short for LLE) keeps everything else, metrics.json included, with that
+section holding only its `error`; its status is "error: <pipeline>: ..." and
+`run_scenario` raises `PipelineError` after writing. A folder without `status` is a run
+that was interrupted. Starting a run removes the
 folder's old status and metrics first, so a stale "ok" never stands next to new data.
 """
 
@@ -27,6 +31,10 @@ from twin.groundtruth import SKIN_REGION_CHEST, motion_metrics, save_gt
 from twin.phantom import Phantom, PhantomState
 
 RerunMode = Literal["save", "spawn", "connect", "none"]
+
+
+class PipelineError(RuntimeError):
+    """A pipeline failed on a finished simulation; the run folder has everything else."""
 
 
 @dataclass(frozen=True)
@@ -187,6 +195,41 @@ def track_xray(scenario: Scenario, xray: dict[str, np.ndarray], rng: np.random.G
     return estimates, metrics
 
 
+def estimate_surface(scenario: Scenario, sim: Simulation, gt: dict[str, np.ndarray],
+                     recorder=None) -> tuple[dict[str, np.ndarray], dict]:
+    """Stages 10-14 of the surface pipeline on the frames its front end turned into voxel
+    models during the run; returns the estimates.npz arrays and the metrics.json `surface`
+    section (scored against the exact tumor center). Raises SurfaceInputError (one line)."""
+    from twin.scoring import surface_metrics
+    from twin.surface import surface_params
+    from twin.surface.pipeline import estimate_tumor
+    from twin.surface.voxel import SurfaceInputError
+
+    front = sim.surface
+    if not front.grids:
+        reason = front.failed[0][1] if front.failed else "no Kinect frame set was complete"
+        raise SurfaceInputError(f"no frame gave a voxel model ({len(front.failed)} failed; first: {reason})")
+    markers = sim.sensors.get("markers")
+    marker_obs = markers.arrays() if markers is not None else {}
+    result = estimate_tumor(np.array(front.t_s), front.grids, sim.planning.t_s, sim.planning.center_m,
+                            surface_params(scenario.surface), marker_obs.get("t_s"), marker_obs.get("centers_tracker_m"))
+    metrics = surface_metrics(result.arrays, gt["t_s"], gt["tumor_center_m"])
+    timing = front.ms_per_frame()
+    metrics.update({
+        "mode": scenario.surface.mode, **result.info,
+        "frames_failed": len(front.failed), "frame_sets_dropped": front.sync.n_dropped,
+        "voxel_iou_fast_vs_faithful": float(np.mean([v for _, v in front.iou_checks])) if front.iou_checks else None,
+        "voxel_iou_checks": len(front.iou_checks),
+        "ms_per_frame_faithful": timing.get("faithful_total"), "ms_per_frame_fast": timing.get("fast_total"),
+        "ms_per_stage": timing,
+    })
+    if front.failed:
+        metrics["first_failure"] = front.failed[0][1]
+    if recorder is not None:
+        recorder.log_surface(result.arrays, front.grids)
+    return result.arrays, metrics
+
+
 KINECT_RERUN_EVERY = 6
 """Kinect frames logged to Rerun: every 6th per unit (5 Hz of 30), which bounds the recording
 (a 512x424 depth and color pair is ~1.5 MB); obs/kinect.npz keeps every frame."""
@@ -212,6 +255,8 @@ class KinectSampler:
         self._unit_index = np.stack(np.unravel_index(order, times.shape), axis=1)  # (N, 2): camera, frame
         self.log = KinectLog(self.rig, times, self.world_from_cam_est)
         self._keep, self._recorder = keep_frames, recorder
+        self.consumers: list = []
+        """Pipelines fed each frame as it is captured (observation only: time, depth, color)."""
         if recorder is not None:
             recorder.log_kinect_rig(self.rig.world_from_cam, self.world_from_cam_est, self.rig.intrinsics.K,
                                     (self.rig.intrinsics.width_px, self.rig.intrinsics.height_px))
@@ -221,6 +266,12 @@ class KinectSampler:
         frame = self.rig.capture(state, camera, self._unit_rngs[camera])
         if self._keep:
             self.log.append(camera, k, frame)
+        if self.consumers:
+            from twin.surface.cloud import DepthFrame
+
+            observed = DepthFrame(t_s=frame.t_s, camera=camera, depth_m=frame.depth_m, color=frame.color)
+            for consumer in self.consumers:
+                consumer(observed)
         if self._recorder is not None and k % KINECT_RERUN_EVERY == 0:
             self._recorder.log_kinect(camera, k, frame, self.rig.intrinsics.K, self.world_from_cam_est[camera])
 
@@ -256,6 +307,28 @@ class KinectSampler:
 
     def close(self) -> None:
         self.rig.close()
+
+
+class PlanningSampler:
+    """Planning labels for the surface correlation model: the tumor center measured over the
+    training part of the run (a planning 4D image or fluoroscopy with fiducials; the surface
+    paper knew its phantom's tumor motion over the first half), at 30 Hz, with Gaussian noise
+    of `labels_noise_mm` per axis. Nothing after the training part is measured."""
+
+    RATE_HZ = 30.0
+
+    def __init__(self, phantom: Phantom, rng: np.random.Generator):
+        cfg = phantom.scenario.surface
+        duration = phantom.scenario.scenario.duration_s
+        # to the end of the training part, plus a margin for the frames' jitter
+        end = min(duration, cfg.train_fraction * duration + 0.2)
+        self.t_s = np.arange(0.0, end + 1e-9, 1.0 / self.RATE_HZ)
+        self.center_m = np.full((len(self.t_s), 3), np.nan)
+        self._sigma_m, self._rng = cfg.labels_noise_mm / 1000.0, rng
+
+    def take(self, index: int, state: PhantomState) -> None:
+        noise = self._rng.normal(0.0, self._sigma_m, 3) if self._sigma_m > 0 else 0.0
+        self.center_m[index] = state.tumor_center_m + noise
 
 
 class StateKeeper:
@@ -312,6 +385,9 @@ class Simulation:
     sensors: dict[str, Sampler]
     calibration: dict | None = None
     """metrics.json `calibration` (with a Kinect pair)."""
+    surface: object | None = None
+    """The surface pipeline's front end (twin.surface.pipeline.SurfaceFrontEnd), fed during the run."""
+    planning: PlanningSampler | None = None
 
 
 def simulate(scenario: Scenario, recorder=None, progress: bool = False,
@@ -325,15 +401,29 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     sim = Simulation(
         gt=GroundTruthLog(phantom, np.arange(0.0, meta.duration_s + 1e-9, 1.0 / meta.gt_rate_hz), recorder),
         sensors={})
-    xray_rng, kinect_rng, marker_rng, cross_rng = streams.sensors.spawn(4)
+    xray_rng, kinect_rng, marker_rng, cross_rng, planning_rng = streams.sensors.spawn(5)
     if not sensors:
-        scenario = scenario.model_copy(update={"kinect": None, "xray": None, "markers": None})
+        scenario = scenario.model_copy(update={"kinect": None, "xray": None, "markers": None, "surface": None,
+                                               "tracking": None})
     if scenario.xray is not None:
         sim.sensors["xray"] = XraySampler(phantom, xray_rng, recorder)
     if scenario.kinect is not None:
         sim.sensors["kinect"] = KinectSampler(phantom, kinect_rng, recorder, keep_frames=keep_kinect_frames)
     if scenario.markers is not None:
         sim.sensors["markers"] = MarkerSampler(phantom, marker_rng, recorder)
+    samplers: list = []
+    if scenario.surface is not None:
+        from twin.surface import front_end_params
+        from twin.surface.cloud import CloudScene
+        from twin.surface.pipeline import SurfaceFrontEnd
+
+        kinect = sim.sensors["kinect"]
+        scene = CloudScene(world_from_cam=kinect.world_from_cam_est, K=kinect.rig.intrinsics.K,
+                           bed_from_world=phantom.bed_from_world)
+        sim.surface = SurfaceFrontEnd(scene, front_end_params(scenario.surface, scenario.kinect.rate_hz))
+        kinect.consumers.append(sim.surface.push)
+        sim.planning = PlanningSampler(phantom, planning_rng)
+        samplers.append(sim.planning)
     keeper = StateKeeper([])
     if "kinect" in sim.sensors and "markers" in sim.sensors:
         # Cross-calibration is scored at three breathing states (quarter, half, three quarters of a breath).
@@ -343,7 +433,9 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     if on_start is not None:
         on_start(sim)
     try:
-        sample(phantom, [sim.gt, *sim.sensors.values(), keeper], meta.name if progress else None)
+        sample(phantom, [sim.gt, *sim.sensors.values(), *samplers, keeper], meta.name if progress else None)
+        if sim.surface is not None:
+            sim.surface.finish()
         if "kinect" in sim.sensors:
             sim.calibration = sim.sensors["kinect"].metrics(keeper.states)
     finally:
@@ -388,6 +480,17 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
                                                           random_streams(scenario).pipelines, recorder)
                 estimates.update(xray_estimates)
                 sensor_metrics["xray"].update(xray_metrics)
+            failures: list[str] = []
+            if scenario.surface is not None:
+                from twin.surface.voxel import SurfaceInputError
+
+                try:
+                    surface_estimates, sensor_metrics["surface"] = estimate_surface(
+                        scenario, sim, sim.gt.arrays(), recorder)
+                    estimates.update(surface_estimates)
+                except SurfaceInputError as error:
+                    sensor_metrics["surface"] = {"error": str(error)}
+                    failures.append(f"surface: {error}")
     except BaseException as error:
         if built:
             _save(out_dir, built[0], save_obs)
@@ -406,5 +509,8 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
                 "argv": sys.argv, "machine": machine()},
     }
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    if failures:
+        (out_dir / "status").write_text(f"error: {failures[0]}\n")
+        raise PipelineError(failures[0])
     (out_dir / "status").write_text("ok\n")
     return RunResult(out_dir=out_dir, metrics=metrics, gt=gt)

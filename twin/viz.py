@@ -17,6 +17,12 @@ Entity tree (paths are fixed: tests and later modules rely on them)::
       tumor/si_mm            Scalars, tumor center displacement along y, mm
       tumor/ap_mm            Scalars, along z, mm
       tumor/lr_mm            Scalars, along x, mm
+      tumor/si_mm_surface    Scalars, the surface pipeline's estimate (eq. 5 on the LLE feature), mm
+      tumor/si_mm_marker     Scalars, the marker baseline's estimate, mm
+      surface/volume_l       Scalars, V of the voxel model, litres
+      surface/area_dm2       Scalars, S of the voxel model, dm^2
+      surface/feature        Scalars, the LLE dimension eq. 5 uses
+    world/surface/voxels     Points3D, the voxel model's surface voxels, once a second
 
 Timelines: `frame` (sequence, the GT frame index) and `sim_time` (duration, s), both set
 on every `log_state`.
@@ -390,6 +396,35 @@ class RunRecorder:
             for v, name in enumerate(self._xray_names):
                 rec.log(f"{XRAY_PATH}/{name}/image/est_{method}", rr.Points2D([uv_px[k, v]], radii=2.0, colors=color))
             rec.log(f"world/tumor/est_{method}", rr.Points3D([center_m[k]], radii=0.002, colors=color))
+
+    def log_surface(self, arrays: Mapping[str, np.ndarray], grids) -> None:
+        """The surface pipeline: its features and tumor SI estimates on the surface frames
+        (sent as columns, one call each), and the voxel model's outer voxels once a second."""
+        rec = self._live_stream()
+        if rec is None:
+            return
+        t = np.asarray(arrays["surface_t_s"], float)
+        times = [rr.TimeColumn(SIM_TIME_TIMELINE, duration=t)]
+        ref = self._tumor_ref_m[1] if self._tumor_ref_m is not None else 0.0
+        series = {"plots/surface/volume_l": arrays["surface_volume_m3"] * 1e3,
+                  "plots/surface/area_dm2": arrays["surface_area_m2"] * 1e2,
+                  "plots/surface/feature": arrays["surface_surrogate"],
+                  f"{TUMOR_SI_PATH}_surface": (arrays["surface_tumor_center_m"][:, 1] - ref) * M_TO_MM}
+        if "marker_tumor_center_m" in arrays:
+            series[f"{TUMOR_SI_PATH}_marker"] = (arrays["marker_tumor_center_m"][:, 1] - ref) * M_TO_MM
+        for path, values in series.items():
+            rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
+        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else 1.0
+        for k in range(0, len(grids), max(1, round(rate))):
+            g = grids[k]
+            p = np.pad(g.occupancy, 1)
+            inner = (p[:-2, 1:-1, 1:-1] & p[2:, 1:-1, 1:-1] & p[1:-1, :-2, 1:-1] & p[1:-1, 2:, 1:-1]
+                     & p[1:-1, 1:-1, :-2] & p[1:-1, 1:-1, 2:])
+            shell = g.occupancy & ~inner
+            centers = (np.argwhere(shell) + g.index_min + 0.5) * g.voxel_m
+            rec.set_time(SIM_TIME_TIMELINE, duration=float(t[k]))
+            rec.log("world/surface/voxels", rr.Points3D(centers.astype(np.float32), radii=g.voxel_m / 2,
+                                                        colors=(230, 160, 120, 255)))
 
     def close(self) -> None:
         """Flush and finish the recording; with mode "save" the .rrd is then complete.

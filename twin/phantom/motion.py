@@ -23,10 +23,11 @@ chest_rise_mm on the anterior skin. The tumor's AP and LR motion and the loop wi
 within 6 cm of the tumor and falls smoothly (Wendland C2) to 0 at 14 cm, carrying the
 difference between the target tumor motion and the anatomical field there.
 
-Tumor target per unit driver: T_a = (+-lr, -si, alpha), T_c = (0, 0, beta). The loop
-width of the path a T_a + c T_c is |beta| times that of (0, -a, c), which is computed on
-the drivers themselves (same definition as the ground-truth metric), so beta follows
-from hysteresis_mm; alpha then makes the AP peak-to-peak equal tumor_ap_mm.
+Tumor target per unit driver (s = tumor_chest_share, 0 by default): T_a = (+-lr,
+-(1 - s) si', (1 - s) kappa), T_c = (0, -s si', s kappa + b). The loop width of the path
+a T_a + c T_c is |b| times that of (0, -m, c), m = (1 - s) a + s c, computed on the drivers
+themselves (same definition as the ground-truth metric), so b follows from hysteresis_mm;
+kappa then makes the AP peak-to-peak equal tumor_ap_mm (s = 0: the old alpha = kappa, beta = b).
 """
 
 from __future__ import annotations
@@ -97,30 +98,38 @@ def _wendland_plateau(distance_m: np.ndarray) -> np.ndarray:
 def tumor_target(cfg: BreathingConfig, tumor_x_m: float, abdomen: np.ndarray, chest: np.ndarray,
                  phase: np.ndarray) -> TumorTarget:
     """Tumor motion per unit driver that gives the scenario's amplitudes and loop width,
-    solved on calibration drivers (abdomen, chest, phase: (T,) over whole cycles)."""
+    solved on calibration drivers (abdomen, chest, phase: (T,) over whole cycles).
+
+    SI follows the mix m = (1 - s) a + s c (s = tumor_chest_share, 0: the diaphragm alone),
+    scaled to tumor_si_mm. AP = kappa m + b c: the kappa m part is a function of SI and opens
+    no loop, so the loop width is |b| times that of the path (0, -m, c), which sets b from
+    hysteresis_mm; kappa then makes the AP peak-to-peak equal tumor_ap_mm."""
     si, ap, lr, h = (v / 1000.0 for v in (cfg.tumor_si_mm, cfg.tumor_ap_mm, cfg.tumor_lr_mm, cfg.hysteresis_mm))
-    beta = 0.0
+    s = cfg.tumor_chest_share
+    mix = (1.0 - s) * abdomen + s * chest
+    mix_ptp = float(peak_to_peak(mix, phase)) if s > 0 else 1.0
+    b = 0.0
     if h > 0.0:
-        width_per_beta = loop_width(np.c_[np.zeros_like(abdomen), -abdomen, chest], phase)
-        if width_per_beta < 1e-3:
+        width_per_b = loop_width(np.c_[np.zeros_like(abdomen), -mix, chest], phase)
+        if width_per_b < 1e-3:
             raise ScenarioError(
                 f"breathing.hysteresis_mm = {cfg.hysteresis_mm}: chest_lag_s = {cfg.chest_lag_s} opens no loop "
                 "in this breathing pattern; use a larger |chest_lag_s|")
-        beta = h / width_per_beta
+        b = h / width_per_b
 
-    def ap_error(alpha: float) -> float:
-        return float(peak_to_peak(alpha * abdomen + beta * chest, phase)) - ap
+    def ap_error(kappa: float) -> float:
+        return float(peak_to_peak(kappa * mix + b * chest, phase)) - ap
 
-    alpha = 0.0
+    kappa = 0.0
     if ap_error(0.0) > 1e-9:
         raise ScenarioError(
             f"breathing.hysteresis_mm = {cfg.hysteresis_mm} needs tumor_ap_mm >= "
             f"{(ap_error(0.0) + ap) * 1e3:.1f} at chest_lag_s = {cfg.chest_lag_s}; raise tumor_ap_mm")
     if ap_error(0.0) < -1e-9:
-        alpha = brentq(ap_error, 0.0, 10.0 * ap + 1.0, xtol=1e-9)
+        kappa = brentq(ap_error, 0.0, 10.0 * ap + 1.0, xtol=1e-9)
     lateral = np.sign(tumor_x_m) or 1.0  # the tumor moves outward with inhalation
-    return TumorTarget(per_abdomen_m=np.array([lateral * lr, -si, alpha]),
-                       per_chest_m=np.array([0.0, 0.0, beta]))
+    return TumorTarget(per_abdomen_m=np.array([lateral * lr, -si * (1.0 - s) / mix_ptp, kappa * (1.0 - s)]),
+                       per_chest_m=np.array([0.0, -si * s / mix_ptp, kappa * s + b]))
 
 
 @dataclass(frozen=True)

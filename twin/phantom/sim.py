@@ -390,7 +390,7 @@ def _calibration(scenario: Scenario, trace) -> tuple[np.ndarray, np.ndarray, np.
         t = np.arange(0.0, t_trace[-1], 0.005)
     else:
         regular = cfg.model_copy(update={"model": "lujan", "period_cv": 0.0, "amplitude_cv": 0.0,
-                                         "drift_mm_per_min": 0.0})
+                                         "drift_mm_per_min": 0.0, "chest_ratio_cv": 0.0})
         breathing = make_breathing(regular, 4 * cfg.period_s, np.random.default_rng(0))
         t = np.arange(0.0, 4 * cfg.period_s, 0.005)
     return breathing.abdomen(t), breathing.chest(t), breathing.phase(t)

@@ -26,12 +26,9 @@ Errors: bad input raises `SurfaceInputError` (a ValueError), one line.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Literal
+from typing import Literal
 
 import numpy as np
-from pydantic import Field
-
-from twin.schema import Frozen
 from twin.surface.correlation import (
     CausalPhaseDetector,
     CorrelationEvaluation,
@@ -82,12 +79,12 @@ from twin.surface.voxel import (
 
 __all__ = [
     "VOXEL_M", "CausalPhaseDetector", "CorrelationEvaluation", "CorrelationParams", "LLEParams", "LLEResult",
-    "MarkerBaseline", "MarkerPCA", "PCAResult", "PhysicalFeatures", "SurfaceConfig", "SurfaceCorrelation",
+    "MarkerBaseline", "MarkerPCA", "PCAResult", "PhysicalFeatures", "SurfaceCorrelation",
     "SurfaceFeatures", "SurfaceInputError", "SurfaceParams", "TemplateBox", "TwoPhaseModel", "VoxelGrid",
     "causal_phases", "evaluate_split", "feature_vector", "find_extrema", "fit_lle", "fit_pca", "fit_single",
-    "fit_two_phase", "marker_baseline", "marker_pca", "mesh_area_m2", "mesh_volume_m3", "occupancy_vectors",
+    "fit_two_phase", "front_end_params", "marker_baseline", "marker_pca", "mesh_area_m2", "mesh_volume_m3", "occupancy_vectors",
     "pearson", "pearson_per_dimension", "physical_features", "principal_motion_range_m", "rmse",
-    "split_phases", "surface_correlation", "surface_features", "template_box", "voxel_area_m2",
+    "split_phases", "surface_correlation", "surface_params", "surface_features", "template_box", "voxel_area_m2",
     "voxel_volume_m3", "voxelize_mesh",
 ]
 
@@ -108,34 +105,30 @@ class SurfaceParams:
     """Principal components of the PCA baseline."""
 
 
-class SurfaceConfig(Frozen):
-    """The surface pipeline's scenario keys (a [surface] table); `params()` builds the stages' settings."""
+def surface_params(cfg) -> SurfaceParams:
+    """Stages 10-13 settings from the scenario's [surface] table (twin.config.SurfaceConfig)."""
+    return SurfaceParams(
+        lle=LLEParams(n_neighbors=cfg.n_neighbors, n_components=cfg.n_components,
+                      contribution=cfg.contribution, tie_break=cfg.tie_break),
+        correlation=CorrelationParams(degree=cfg.degree, train_fraction=cfg.train_fraction),
+        lle_fit=cfg.lle_fit)
 
-    voxel_mm: Annotated[float, Field(ge=1.0, le=20.0)] = 5.0
-    """Voxel edge, mm (the paper: 5 mm)."""
-    voxelizer: Literal["columns", "points"] = "columns"
-    """Solid voxelizer: vertical-ray parity per column, or Open3D occupancy per voxel center."""
-    n_neighbors: Annotated[int, Field(ge=2, le=100)] = 12
-    """LLE neighbours K."""
-    n_components: Annotated[int, Field(ge=1, le=20)] = 10
-    """LLE dimensions computed (the paper's Table 1: 10)."""
-    contribution: Annotated[float, Field(gt=0.0, le=1.0)] = 0.75
-    """LLE d: cumulative inverse-eigenvalue share to reach."""
-    tie_break: Literal["time", "index"] = "time"
-    """Order among equidistant LLE neighbours."""
-    degree: Annotated[int, Field(ge=1, le=5)] = 3
-    """Eq. 5 polynomial degree (the paper: 2 or 3)."""
-    train_fraction: Annotated[float, Field(ge=0.05, le=0.95)] = 0.5
-    """Share of the recording the correlation model is fitted on, from the start (the paper: half)."""
-    lle_fit: LLEFit = "sequence"
-    """LLE on the whole recording (the paper) or on the training part only."""
 
-    def params(self) -> SurfaceParams:
-        return SurfaceParams(
-            lle=LLEParams(n_neighbors=self.n_neighbors, n_components=self.n_components,
-                          contribution=self.contribution, tie_break=self.tie_break),
-            correlation=CorrelationParams(degree=self.degree, train_fraction=self.train_fraction),
-            lle_fit=self.lle_fit)
+def front_end_params(cfg, kinect_rate_hz: float):
+    """Stages 1-9 settings from the [surface] table."""
+    from twin.surface.cloud import CloudParams, ICPParams
+    from twin.surface.heightfield import HeightFieldParams
+    from twin.surface.pipeline import FrontEndParams
+    from twin.surface.watertight import WatertightParams
+
+    every = max(1, round(kinect_rate_hz / cfg.rate_hz))
+    rate = kinect_rate_hz / every
+    return FrontEndParams(
+        mode=cfg.mode, every=every,
+        check_every=0 if cfg.check_every_s == 0 else max(1, round(cfg.check_every_s * rate)),
+        cloud=CloudParams(icp=ICPParams(mode=cfg.icp)),
+        watertight=WatertightParams(poisson_depth=cfg.poisson_depth),
+        heightfield=HeightFieldParams(voxel_m=cfg.voxel_mm / 1000.0))
 
 
 @dataclass

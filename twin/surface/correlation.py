@@ -348,9 +348,11 @@ def evaluate_split(r: np.ndarray, target: np.ndarray, params: CorrelationParams 
     sample_rate_hz: the surrogate's rate (for the causal detector's smoothing). The test
     part's phases come from its own peaks and valleys, as the paper evaluated offline; the
     causal detector's are given beside them. valid: (n,) bool, training samples to fit on
-    (default all; the marker baseline leaves out samples where the marker was unseen)."""
+    (default all; the marker baseline leaves out samples where the marker was unseen).
+    Only the training part of the target is read for the fit: a pipeline passes its planning
+    labels there and NaN after (then `truth` is NaN and scoring compares the predictions
+    with the ground truth itself)."""
     x = _check_signal(r, "surrogate")
-    _check_target(target, len(x))
     if not (sample_rate_hz > 0 and np.isfinite(sample_rate_hz)):
         raise SurfaceInputError(f"sample_rate_hz = {sample_rate_hz}; allowed: > 0")
     n = len(x)
@@ -358,6 +360,9 @@ def evaluate_split(r: np.ndarray, target: np.ndarray, params: CorrelationParams 
     if n_train < 2 * (params.degree + 1) or n - n_train < 2:
         raise SurfaceInputError(
             f"sequence of {n} samples is too short to fit degree {params.degree} on {params.train_fraction:g} of it and test on the rest")
+    if np.shape(target)[:1] != (n,):
+        raise SurfaceInputError(f"target must be (n,) or (n, k) with n = {n} surrogate samples, got shape {np.shape(target)}")
+    _check_target(np.asarray(target)[:n_train], n_train)
     target = np.asarray(target, float)
     train, test = slice(0, n_train), slice(n_train, n)
     phase_train = split_phases(x[train], params.min_prominence)

@@ -1,0 +1,402 @@
+"""The fused thoracoabdominal point cloud: stages 1-5 of the surface paper (seed 000).
+
+"Point Cloud Acquisition System" and "Modeling of Thoracoabdominal Surface With Respiratory
+Movement": the two Kinect frames nearest in time are fused into one world cloud with the
+calibrated extrinsics (eq. 1-2), denoised (bilateral filter, statistical outlier removal),
+finely registered (ICP, eq. 3), segmented (distance and color thresholds) and smoothed
+(moving least squares).
+
+Inputs are observations only: `DepthFrame` holds what a Kinect delivers (timestamp, depth,
+color), and `CloudScene` what the set-up knows (estimated camera poses from the plate
+calibration, intrinsics, the couch's place). Points are world, m (DESIGN.md frames).
+
+Bad input raises `SurfaceInputError` (one line).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from twin.surface.voxel import SurfaceInputError
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """One Kinect frame as the pipeline sees it (no ground-truth channel)."""
+
+    t_s: float
+    camera: int
+    depth_m: np.ndarray
+    """(H, W) float32 z-depth, m, 0 where invalid."""
+    color: np.ndarray
+    """(H, W, 3) uint8 RGB registered to the depth image."""
+
+
+@dataclass(frozen=True)
+class CloudScene:
+    """What the fixed set-up knows: calibrated poses, intrinsics, and where the couch is."""
+
+    world_from_cam: np.ndarray
+    """(C, 4, 4) ESTIMATED camera poses (plate calibration, eq. 1-2)."""
+    K: np.ndarray
+    """(3, 3) depth intrinsics (shared by the units)."""
+    bed_from_world: np.ndarray
+    """(3,) bed frame = world + bed_from_world: the couch top is the bed frame's z = 0."""
+
+    def __post_init__(self) -> None:
+        poses = np.asarray(self.world_from_cam, float)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+            raise SurfaceInputError(f"world_from_cam must be (C, 4, 4) camera poses, got shape {poses.shape}")
+        bad = [c for c in range(len(poses)) if not np.all(np.isfinite(poses[c]))]
+        if bad:
+            raise SurfaceInputError(f"camera {bad[0]} has no calibrated pose (NaN); the surface pipeline needs "
+                                    "every unit calibrated")
+        object.__setattr__(self, "world_from_cam", poses)
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A world point cloud with what each point came from."""
+
+    points_m: np.ndarray
+    """(N, 3) world, m."""
+    colors: np.ndarray
+    """(N, 3) uint8 RGB."""
+    camera: np.ndarray
+    """(N,) int unit index."""
+    normals: np.ndarray | None = None
+    """(N, 3) unit normals facing the camera that saw the point, once estimated."""
+
+    def __len__(self) -> int:
+        return len(self.points_m)
+
+    def select(self, keep: np.ndarray) -> Cloud:
+        return Cloud(self.points_m[keep], self.colors[keep], self.camera[keep],
+                     None if self.normals is None else self.normals[keep])
+
+
+# --- stage 1: approximate synchronization and fusion (eq. 1-2) ----------------------------------
+
+class PairSynchronizer:
+    """Stage 1, approximate synchronization: each frame of unit 0 is paired with the other
+    units' frames nearest to it in time ("simultaneous frames of different cameras were fused
+    into one frame"; the paper's units run on two computers, so only approximately).
+
+    Streaming: `push` frames in arrival order; a unit-0 frame is released once every other
+    unit has delivered a frame at or after it (then its nearest frame is known), or at
+    `flush`. A set whose skew exceeds `max_skew_s` (a dropped frame) is not fused and is
+    counted in `n_dropped`.
+    """
+
+    def __init__(self, n_cameras: int, max_skew_s: float = 1.0 / 60.0):
+        if n_cameras < 1:
+            raise SurfaceInputError(f"n_cameras must be >= 1, got {n_cameras}")
+        self.n_cameras, self.max_skew_s = n_cameras, max_skew_s
+        self._pending: list[DepthFrame] = []
+        self._recent: list[list[DepthFrame]] = [[] for _ in range(n_cameras)]
+        self.n_dropped = 0
+
+    def push(self, frame: DepthFrame) -> list[tuple[DepthFrame, ...]]:
+        """Add one frame; returns the frame sets that became complete (time order)."""
+        if not 0 <= frame.camera < self.n_cameras:
+            raise SurfaceInputError(f"frame from camera {frame.camera}; the rig has units 0..{self.n_cameras - 1}")
+        if frame.camera == 0:
+            self._pending.append(frame)
+        else:
+            recent = self._recent[frame.camera]
+            recent.append(frame)
+            del recent[:-3]  # the nearest frame to a pending one is among the last few
+        return self._release(final=False)
+
+    def flush(self) -> list[tuple[DepthFrame, ...]]:
+        """The sets still pending at the end of the stream."""
+        return self._release(final=True)
+
+    def _release(self, final: bool) -> list[tuple[DepthFrame, ...]]:
+        done = []
+        while self._pending:
+            ref = self._pending[0]
+            others = self._recent[1:]
+            if not final and not all(r and r[-1].t_s >= ref.t_s for r in others):
+                break
+            self._pending.pop(0)
+            chosen = [min(r, key=lambda f: abs(f.t_s - ref.t_s)) if r else None for r in others]
+            if any(f is None or abs(f.t_s - ref.t_s) > self.max_skew_s for f in chosen):
+                self.n_dropped += 1
+                continue
+            done.append((ref, *chosen))
+        return done
+
+
+def frame_set_time_s(frames: Sequence[DepthFrame]) -> float:
+    """Timestamp of a fused frame: the mean of its frames' timestamps."""
+    return float(np.mean([f.t_s for f in frames]))
+
+
+def back_project(depth_m: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 1-2 composed: valid depth pixels to world points. Returns (N, 3) m and (N, 2) (v, u)."""
+    v, u = np.nonzero(depth_m > 0)
+    z = depth_m[v, u].astype(np.float64)
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], np.stack([v, u], axis=1)
+
+
+# --- stage 2: denoising ----------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class DenoiseParams:
+    """Stage 2 settings."""
+
+    bilateral_kernel_px: int = 5
+    """Bilateral window, px (odd)."""
+    bilateral_depth_sigma_m: float = 0.01
+    """Range sigma, m: pixels further apart in depth barely mix, so edges (and the 0 of invalid
+    pixels) are kept."""
+    bilateral_space_sigma_px: float = 2.0
+    """Spatial sigma, px."""
+    outlier_neighbors: int = 20
+    """Statistical outlier removal: neighbours whose mean distance is compared."""
+    outlier_std_ratio: float = 2.0
+    """A point is an outlier when its mean neighbour distance exceeds mean + ratio x std."""
+
+
+def bilateral_depth(depth_m: np.ndarray, params: DenoiseParams = DenoiseParams()) -> np.ndarray:
+    """Stage 2a: bilateral filter of a depth image (Tomasi & Manduchi 1998; Open3D
+    `t.geometry.Image.filter_bilateral` on float32 metres). Invalid pixels stay 0: their
+    depth differs from any valid one by far more than the range sigma."""
+    depth = np.ascontiguousarray(depth_m, np.float32)
+    if depth.ndim != 2:
+        raise SurfaceInputError(f"depth image must be (H, W), got shape {depth.shape}")
+    image = o3d.t.geometry.Image(o3d.core.Tensor(depth))
+    out = image.filter_bilateral(kernel_size=params.bilateral_kernel_px, value_sigma=params.bilateral_depth_sigma_m,
+                                 dist_sigma=params.bilateral_space_sigma_px).as_tensor().numpy().reshape(depth.shape)
+    out[depth == 0] = 0.0
+    return out
+
+
+def _legacy(points_m: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points_m, np.float64)))
+
+
+def remove_outliers(cloud: Cloud, params: DenoiseParams = DenoiseParams()) -> Cloud:
+    """Stage 2b: statistical outlier removal (the paper's "statistical filtering", Moore 1978;
+    Open3D `remove_statistical_outlier`)."""
+    if len(cloud) <= params.outlier_neighbors:
+        return cloud
+    _, kept = _legacy(cloud.points_m).remove_statistical_outlier(params.outlier_neighbors, params.outlier_std_ratio)
+    return cloud.select(np.asarray(kept, np.int64))
+
+
+def fuse(frames: Sequence[DepthFrame], scene: CloudScene, params: DenoiseParams = DenoiseParams(),
+         cam_correction: np.ndarray | None = None) -> Cloud:
+    """Stages 1-2a: the frames' bilateral-filtered depth back-projected to one world cloud with
+    the estimated poses (eq. 1-2), each unit's points corrected by `cam_correction[c]` (4, 4)
+    world-from-world (stage 3's ICP) when given."""
+    points, colors, cams = [], [], []
+    for f in frames:
+        if not 0 <= f.camera < len(scene.world_from_cam):
+            raise SurfaceInputError(f"frame from camera {f.camera}; the scene has {len(scene.world_from_cam)} poses")
+        pose = scene.world_from_cam[f.camera]
+        if cam_correction is not None:
+            pose = cam_correction[f.camera] @ pose
+        p, vu = back_project(bilateral_depth(f.depth_m, params), scene.K, pose)
+        points.append(p)
+        colors.append(f.color[vu[:, 0], vu[:, 1]])
+        cams.append(np.full(len(p), f.camera))
+    if not points or sum(len(p) for p in points) == 0:
+        raise SurfaceInputError("the fused frame has no valid depth pixel (missing camera data); "
+                                "each unit must deliver a depth image")
+    return Cloud(np.concatenate(points), np.concatenate(colors), np.concatenate(cams))
+
+
+# --- stage 3: fine registration ------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class ICPParams:
+    """Stage 3 settings."""
+
+    mode: str = "once"
+    """"once": registered on the first fused frame and reused (the units are fixed); "per_frame":
+    every frame; "off": calibration only."""
+    max_correspondence_m: float = 0.01
+    """Pairs further apart are not matched."""
+    downsample_m: float = 0.005
+    """Voxel size the clouds are thinned to before ICP."""
+    max_iterations: int = 30
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("once", "per_frame", "off"):
+            raise SurfaceInputError(f"icp mode {self.mode!r} is unknown; allowed: once, per_frame, off")
+
+
+def register_icp(source_m: np.ndarray, target_m: np.ndarray, params: ICPParams = ICPParams()) -> np.ndarray:
+    """Stage 3, eq. 3: the rigid (4, 4) world-from-world transform that moves the source cloud
+    onto the target, point-to-plane ICP (Open3D legacy `registration_icp`; eq. 3 is the
+    point-to-point error, point-to-plane converges in fewer iterations on a smooth body
+    surface to the same minimum for exact overlap; the tensor `t.pipelines` ICP is 30x slower
+    here). Starts at the identity: the calibration is already close."""
+    src = _legacy(source_m).voxel_down_sample(params.downsample_m)
+    tgt = _legacy(target_m).voxel_down_sample(params.downsample_m)
+    if len(src.points) < 10 or len(tgt.points) < 10:
+        raise SurfaceInputError(f"ICP needs two overlapping clouds; got {len(src.points)} and {len(tgt.points)} points")
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * params.downsample_m, max_nn=30))
+    result = o3d.pipelines.registration.registration_icp(
+        src, tgt, params.max_correspondence_m, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=params.max_iterations))
+    return np.asarray(result.transformation)
+
+
+# --- stage 4: segmentation -------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class SegmentParams:
+    """Stage 4: the thoracoabdominal region by distance and color thresholds (bed frame, m)."""
+
+    min_height_m: float = 0.03
+    """Points lower than this above the couch top are couch or its edge."""
+    max_height_m: float = 0.5
+    half_width_m: float = 0.3
+    """|x| from the couch's midline."""
+    y_range_m: tuple[float, float] = (-0.35, 0.3)
+    """The thoracoabdominal span along the couch (the phantom's torso lies in it)."""
+    min_red_chromaticity: float = 0.37
+    """r / (r + g + b) of skin (the couch is blue, the markers white: 1/3)."""
+    min_red_minus_blue: int = 25
+
+
+def segment(cloud: Cloud, scene: CloudScene, params: SegmentParams = SegmentParams()) -> Cloud:
+    """Stage 4: keep the points inside the thoracoabdominal box over the couch (distance
+    thresholds) whose color is skin-like (the auxiliary color limit). The paper gives no
+    numbers; the box and a red-chromaticity rule are the simplest reading."""
+    p = cloud.points_m + scene.bed_from_world
+    rgb = cloud.colors.astype(np.int32)
+    total = rgb.sum(axis=1)
+    keep = ((p[:, 2] >= params.min_height_m) & (p[:, 2] <= params.max_height_m)
+            & (np.abs(p[:, 0]) <= params.half_width_m)
+            & (p[:, 1] >= params.y_range_m[0]) & (p[:, 1] <= params.y_range_m[1])
+            & (rgb[:, 0] >= params.min_red_chromaticity * np.maximum(total, 1))
+            & (rgb[:, 0] - rgb[:, 2] >= params.min_red_minus_blue))
+    if not keep.any():
+        raise SurfaceInputError("segmentation left no point (no skin-colored point in the thoracoabdominal box over "
+                                "the couch); check the camera poses and [surface] segmentation thresholds")
+    return cloud.select(keep)
+
+
+# --- stage 5: moving least squares -------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class MLSParams:
+    """Stage 5 settings."""
+
+    neighbors: int = 40
+    """Points in each local fit: on the 3 mm thinned cloud they reach ~11 mm, several times
+    the Kinect's 1-2 mm depth noise (with 24, reaching 8 mm, the local plane of a few percent
+    of the points was tilted by the noise)."""
+    radius_m: float = 0.015
+    """Gaussian weight scale h: w = exp(-d^2 / h^2)."""
+
+
+def mls_smooth(cloud: Cloud, scene: CloudScene, params: MLSParams = MLSParams()) -> Cloud:
+    """Stage 5: moving least squares (Breitkopf et al. 2005): at each point a weighted local
+    plane (weighted PCA of its K neighbours), then a weighted quadratic height
+    w(u, v) = a + b u + c v + d u^2 + e uv + f v^2 over it; the point moves onto the quadratic
+    and its normal is the quadratic's, turned to face the unit that saw it. Open3D has no MLS;
+    this is the KD-tree local quadratic fit, vectorized over all points."""
+    p = cloud.points_m
+    k = min(params.neighbors, len(p))
+    if k < 6:
+        raise SurfaceInputError(f"MLS needs at least 6 points for its quadratic fits, got {len(p)}")
+    dist, idx = cKDTree(p).query(p, k=k, workers=-1)
+    nb = p[idx]                                                    # (N, k, 3)
+    w = np.exp(-(dist / params.radius_m) ** 2)                     # (N, k)
+    w /= w.sum(axis=1, keepdims=True)
+    center = np.einsum("nk,nkd->nd", w, nb)
+    d = nb - center[:, None]
+    cov = np.einsum("nk,nki,nkj->nij", w, d, d)
+    _, vecs = np.linalg.eigh(cov)                                  # ascending: vecs[..., 0] is the normal
+    frame = vecs[:, :, [1, 2, 0]]                                  # columns e1, e2, n
+    u, v, h = (np.einsum("nkd,nd->nk", d, frame[:, :, a]) for a in range(3))   # local coordinates
+    # Normal equations of the weighted fit from the weighted moments m[a, b] = sum w u^a v^b
+    # (a + b <= 4): 15 sums instead of a (N, k, 6, 6) product.
+    powers_u, powers_v = [w], [np.ones_like(v)]                    # w u^a and v^b
+    for _ in range(4):
+        powers_u.append(powers_u[-1] * u)
+        powers_v.append(powers_v[-1] * v)
+    moment = {(a, b): np.einsum("nk,nk->n", powers_u[a], powers_v[b]) for a in range(5) for b in range(5 - a)}
+    basis = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]       # 1, u, v, u^2, uv, v^2
+    AtA = np.stack([np.stack([moment[(a + c, b + e)] for c, e in basis], -1) for a, b in basis], -2)
+    Atb = np.stack([np.einsum("nk,nk,nk->n", powers_u[a], powers_v[b], h) for a, b in basis], -1)
+    coef = np.linalg.solve(AtA + 1e-12 * np.eye(6), Atb[..., None])[..., 0]   # (N, 6)
+    q = np.einsum("nd,nde->ne", p - center, frame)                 # the point itself, local
+    qu, qv = q[:, 0], q[:, 1]
+    height = coef[:, 0] + coef[:, 1] * qu + coef[:, 2] * qv + coef[:, 3] * qu ** 2 + coef[:, 4] * qu * qv + coef[:, 5] * qv ** 2
+    du = coef[:, 1] + 2 * coef[:, 3] * qu + coef[:, 4] * qv
+    dv = coef[:, 2] + coef[:, 4] * qu + 2 * coef[:, 5] * qv
+    # An ill-conditioned fit (neighbours nearly on a line, at a rim) tilts the quadratic wildly:
+    # where its slope exceeds 30 deg from the local plane, the plane's projection is kept.
+    wild = (np.hypot(du, dv) > np.tan(np.deg2rad(30.0))) | (np.abs(height) > params.radius_m)
+    height[wild], du[wild], dv[wild] = 0.0, 0.0, 0.0
+    moved = center + frame[:, :, 0] * qu[:, None] + frame[:, :, 1] * qv[:, None] + frame[:, :, 2] * height[:, None]
+    normal = frame[:, :, 2] - frame[:, :, 0] * du[:, None] - frame[:, :, 1] * dv[:, None]
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    to_camera = scene.world_from_cam[cloud.camera, :3, 3] - moved
+    normal *= np.where(np.einsum("nd,nd->n", normal, to_camera) < 0, -1.0, 1.0)[:, None]
+    return Cloud(moved, cloud.colors, cloud.camera, normal)
+
+
+# --- stages 1-5 together -----------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class CloudParams:
+    """Stages 1-5 settings."""
+
+    denoise: DenoiseParams = field(default_factory=DenoiseParams)
+    icp: ICPParams = field(default_factory=ICPParams)
+    segment: SegmentParams = field(default_factory=SegmentParams)
+    mls: MLSParams = field(default_factory=MLSParams)
+    downsample_m: float = 0.003
+    """The segmented cloud is thinned to one point per voxel of this size before MLS (the two
+    units overlap on the midline, and the later stages cost per point)."""
+
+
+def icp_correction(frames: Sequence[DepthFrame], scene: CloudScene, params: CloudParams = CloudParams()) -> np.ndarray:
+    """Stage 3 for a frame set: (C, 4, 4) corrections that register every unit's cloud onto
+    unit 0's (identity for unit 0). As in the paper, ICP runs before segmentation, on the
+    whole scene over the couch: the flat couch top pins the rotation about the torso's long
+    axis, which the nearly cylindrical torso alone leaves free (measured: on the segmented
+    torso only, ICP turned unit 1 by 8.8 deg about y from a 0.1 deg calibration)."""
+    cloud = fuse(frames, scene, params.denoise)
+    p = cloud.points_m + scene.bed_from_world
+    near = ((np.abs(p[:, 0]) <= params.segment.half_width_m + 0.1) & (p[:, 2] > -0.05)
+            & (p[:, 1] >= params.segment.y_range_m[0] - 0.1) & (p[:, 1] <= params.segment.y_range_m[1] + 0.1))
+    cloud = cloud.select(near)
+    correction = np.tile(np.eye(4), (len(scene.world_from_cam), 1, 1))
+    target = cloud.points_m[cloud.camera == 0]
+    for c in np.unique(cloud.camera):
+        if c != 0:
+            correction[c] = register_icp(cloud.points_m[cloud.camera == c], target, params.icp)
+    return correction
+
+
+def thin(cloud: Cloud, voxel_m: float) -> Cloud:
+    """One point per occupied voxel of edge voxel_m (the first in input order)."""
+    keys = np.floor(cloud.points_m / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return cloud.select(np.sort(first))
+
+
+def surface_cloud(frames: Sequence[DepthFrame], scene: CloudScene, params: CloudParams = CloudParams(),
+                  cam_correction: np.ndarray | None = None) -> Cloud:
+    """Stages 1-5 for one frame set: fuse (eq. 1-2) with the ICP correction (eq. 3), bilateral
+    filter, outlier removal, segmentation, thinning, MLS. Returns the smoothed thoracoabdominal
+    cloud with outward normals."""
+    cloud = fuse(frames, scene, params.denoise, cam_correction)
+    cloud = segment(cloud, scene, params.segment)
+    cloud = remove_outliers(thin(cloud, params.downsample_m), params.denoise)
+    return mls_smooth(cloud, scene, params.mls)
