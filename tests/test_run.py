@@ -16,9 +16,14 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "regular"
-    result = runner.invoke(app, ["run", str(ROOT / "scenes" / "regular.toml"), "--out", str(out), "--duration", "2",
-                                 "--save-obs"])
+    # The default scene without its surface pipeline, which needs more than a breath (2 s is
+    # half of one; tests/test_surface_pipeline.py runs it).
+    folder = tmp_path_factory.mktemp("run")
+    scene = folder / "regular.toml"
+    text = (ROOT / "scenes" / "regular.toml").read_text()
+    scene.write_text(text[:text.index("[surface]")])
+    out = folder / "regular"
+    result = runner.invoke(app, ["run", str(scene), "--out", str(out), "--duration", "2", "--save-obs"])
     assert result.exit_code == 0, result.output
     assert result.output.count("\n") == 1 and "regular: 2.0 s simulated" in result.output  # one-line summary
     return out

@@ -31,3 +31,9 @@ def test_scene_runs_briefly_and_deterministically(path):
     # The tumor moves (every scene breathes), and by less than the physiological bound.
     travel_mm = np.ptp(first["tumor_center_m"], axis=0) * 1e3
     assert 0.5 < travel_mm.max() < 60.0
+    if runs[0].surface is not None:  # the surface front end's voxel models are seeded too
+        a, b = runs[0].surface, runs[1].surface
+        assert a.grids and not a.failed, a.failed
+        assert a.t_s == b.t_s
+        assert all(np.array_equal(x.index_min, y.index_min) and np.array_equal(x.occupancy, y.occupancy)
+                   for x, y in zip(a.grids, b.grids))

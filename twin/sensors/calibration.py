@@ -340,6 +340,9 @@ def calibration_metrics(calibrations: list[CameraCalibration], world_from_cam_tr
             "ndi_err_max_mm": number(cross_score.err_max_mm), "ndi_err_rms_mm": number(cross_score.err_rms_mm),
             "ndi_err_vs_tracker_max_mm": number(float(np.nanmax(vs))) if np.isfinite(vs).any() else None,
             "ndi_missing": int(cross_score.n_missing),
+            # the paper's Fig. 9: per breathing state (rows) and marker (columns), null where unseen
+            "ndi_err_mm_per_state": [[number(v) for v in row] for row in cross_score.err_mm],
+            "ndi_err_vs_tracker_mm_per_state": [[number(v) for v in row] for row in vs],
         })
     return out
 
