@@ -1,21 +1,19 @@
 """Benchmark of the X-ray trackers (seed 001) on synthetic orthogonal sequences.
 
-`bench_tracking()` returns a dict:
+A script over twin.tracking.bench (the speed part, also `twin bench tracking`, which writes
+experiments/results/bench_tracking.json naming the machine). `bench_tracking()` returns a dict:
 
-- speed, per detector size S in (256, 512): ms_per_frame_2dr_S, ms_per_frame_3dr_S (median
-  per-frame tracking time), ms_train_2dr_S, ms_train_3dr_S (median of repeated trainings:
-  hypotheses, features, ridge fit; eq. 1-2, 6), ms_window_2dr_S, ms_window_3dr_S (the
-  section 2.4 window selection, apart), and every baseline's ms_per_frame_<method>_S;
-  reference_ms (and reference_ms_after): a fixed single-threaded numpy sort timed in the
-  same process, so that numbers from a noisy machine can be compared by ratio. The paper: 3DR 30 ms per frame, 2DR 60 ms,
-  training 50 ms, on a 3.4 GHz CPU.
+- speed, per detector size S in (256, 512): twin.tracking.bench.bench_tracking's figures
+  (ms_per_frame_<method>_S, ms_train_2dr_S, ms_train_3dr_S, ms_window_*_S, reference_ms
+  and reference_ms_after: a same-process yardstick for comparing noisy machines by ratio).
+  The paper: 3DR 30 ms per frame, 2DR 60 ms, training 50 ms, on a 3.4 GHz CPU.
 - accuracy, per scene kind and size: err3d_px_mean / _std / _p95, err2d_px_mean per view,
   failure_rate for every method, and gt_displacement_px; px = detector pixels at the
-  isocenter (the paper's unit). Scene kinds (synthetic.py): "textured" (a textured tumor
-  over static anatomy at half its contrast), "uniform" (a homogeneous low-contrast tumor,
-  as the twin's spheroid, over faint static anatomy), "ribs" (uniform tumor crossing
-  static rib bars: the hard case), "moving_anatomy" (a uniform tumor over anatomy at half
-  its contrast that moves 0.6 as far as the tumor: the twin's regime, layers.py).
+  isocenter (the paper's unit). Scene kinds (twin.tracking.bench.SCENES): "textured" (a
+  textured tumor over static anatomy at half its contrast), "uniform" (a homogeneous
+  low-contrast tumor, as the twin's spheroid, over faint static anatomy), "ribs" (uniform
+  tumor crossing static rib bars: the hard case), "moving_anatomy" (a uniform tumor over
+  anatomy at half its contrast that moves 0.6 as far as the tumor: the twin's regime, layers.py).
 - ablations of the paper-vagueness choices (regression.py, hog.py, window.py) on the
   "uniform", "textured" and "moving_anatomy" scenes at 512: err3d_px_mean of 2DR and 3DR
   per variant.
@@ -25,32 +23,18 @@
   also the ablations' err3d_px_mean on the run (the tables of regression.py).
 
 Run: `python experiments/bench_tracking.py [--quick] [--run DIR ...] [--run-ablations]`
-prints the dict as JSON (the `twin bench tracking` wiring adds the machine and writes the
-file).
+prints the dict as JSON (--quick: the speed part alone, 20 frames, 5 trainings).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import numpy as np
 
-from twin.tracking import METHODS, TrackingParams, make_tracker, run_method
-from twin.tracking import synthetic as syn
-from twin.tracking.sequence import check_images
-
-SCENES = {
-    "textured": {"background_gray": 20.0},
-    "uniform": {"n_texture": 0, "body_gray": 20.0, "background_gray": 3.0},
-    "ribs": {"n_texture": 0, "body_gray": 20.0, "background_gray": 3.0, "n_ribs": 5},
-    "moving_anatomy": {"n_texture": 0, "body_gray": 20.0, "background_gray": 10.0},
-}
-"""Scene kinds: keyword arguments of synthetic.make_scene."""
-
-ANATOMY_FRACTION = {"moving_anatomy": 0.6}
-"""synthetic.render_sequence's anatomy_fraction per scene kind (0 when absent: static)."""
+from twin.tracking import METHODS, TrackingParams, run_method
+from twin.tracking.bench import SCENES, bench_tracking as bench_speed, reference_ms, sequence
 
 ABLATIONS = {
     "default": {},
@@ -75,16 +59,6 @@ ABLATIONS = {
 """Variants of the paper-vagueness decisions, as updates of TrackingParams' parts."""
 
 
-def sequence(size: int, scene_kind: str, n_frames: int, seed: int, noise_gray: float = 3.0):
-    """A breathing sequence (15 mm SI, 4 mm AP, 1.5 mm LR, 4 s, 5 Hz) of one scene kind."""
-    rng = np.random.default_rng(seed)
-    pair = syn.pinhole_pair(size)
-    scene = syn.make_scene(rng, **SCENES[scene_kind])
-    centers = syn.breathing_centers(n_frames)
-    images = syn.render_sequence(pair, scene, centers, rng, noise_gray, ANATOMY_FRACTION.get(scene_kind, 0.0))
-    return pair, centers, images, syn.initial_tumor(pair, scene, centers[0])
-
-
 def params_with(update: dict) -> TrackingParams:
     base = TrackingParams()
     parts = {name: getattr(base, name).__class__(**{**getattr(base, name).__dict__, **fields})
@@ -105,38 +79,6 @@ def scores(result, pair, centers) -> dict:
             "err3d_px_p95": float(np.percentile(finite, 95)) if len(finite) else float("nan"),
             "err2d_px_mean": [float(np.nanmean(err2d[:, k])) if len(err2d) else float("nan") for k in range(2)],
             "failure_rate": float(np.mean(result.lost[1:]))}
-
-
-def reference_ms(repeats: int = 20) -> float:
-    """Median time to sort 2^20 fixed float32 numbers (single-threaded numpy, no BLAS):
-    a same-process yardstick of the CPU's speed under the current load."""
-    values = np.random.default_rng(0).random(1 << 20, dtype=np.float32)
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        np.sort(values)
-        times.append(time.perf_counter() - started)
-    return float(np.median(times) * 1e3)
-
-
-def speed(size: int, n_frames: int, repeats: int) -> dict:
-    pair, _, images, init = sequence(size, "uniform", n_frames, seed=0)
-    frames = check_images(images, pair)
-    out = {}
-    for method in METHODS:
-        result = run_method(method, images, pair, init, TrackingParams(), np.random.default_rng(1))
-        out[f"ms_per_frame_{method}_{size}"] = float(np.nanmedian(result.ms_per_frame))
-        if method in ("2dr", "3dr"):
-            tracker = make_tracker(method, pair)
-            train_ms, window_ms = [], []
-            for r in range(repeats):
-                started = time.perf_counter()
-                tracker.train(frames[0], init, np.random.default_rng(r))
-                train_ms.append((time.perf_counter() - started) * 1e3 - tracker.ms_window)
-                window_ms.append(tracker.ms_window)
-            out[f"ms_train_{method}_{size}"] = float(np.median(train_ms))
-            out[f"ms_window_{method}_{size}"] = float(np.median(window_ms))
-    return out
 
 
 def accuracy(size: int, scene_kind: str, n_frames: int, seeds: int, methods=tuple(METHODS)) -> dict:
@@ -172,16 +114,12 @@ def ablations(size: int, scene_kind: str, n_frames: int, seeds: int) -> dict:
 def bench_tracking(sizes=(256, 512), n_frames: int = 40, seeds: int = 3, repeats: int = 7,
                    with_ablations: bool = True) -> dict:
     """The benchmark dict (see the module docstring)."""
-    result: dict = {"benchmark": "tracking", "synthetic_frames": n_frames, "seeds": seeds,
-                    "reference_ms": reference_ms()}
-    for size in sizes:
-        result.update(speed(size, n_frames, repeats))
+    result: dict = {**bench_speed(n_frames, repeats, sizes), "seeds": seeds}
     result["accuracy"] = {f"{kind}_{size}": accuracy(size, kind, n_frames, seeds)
                           for kind in SCENES for size in sizes}
     if with_ablations:
         result["ablations_512"] = {kind: ablations(512, kind, n_frames, seeds)
                                    for kind in ("uniform", "textured", "moving_anatomy")}
-    result["reference_ms_after"] = reference_ms()
     return result
 
 
@@ -229,9 +167,7 @@ def main() -> None:
         result = {"benchmark": "tracking", "reference_ms": reference_ms(),
                   "twin_runs": {d: twin_run(d, args.run_ablations) for d in args.run}}
     elif args.quick:
-        result = {"benchmark": "tracking", "reference_ms": reference_ms()}
-        for size in (256, 512):
-            result.update(speed(size, 20, 5))
+        result = bench_speed(frames=20, repeats=5)
     else:
         result = bench_tracking()
     print(json.dumps(result, indent=2))

@@ -96,6 +96,42 @@ def bench_xray(
     report(measure(scenario, frames), out)
 
 
+@bench_app.command("tracking")
+def bench_tracking(
+    out: Annotated[Optional[Path], typer.Option("--out", help="JSON file to write.")] = None,
+    frames: Annotated[int, typer.Option(help="Synthetic frames tracked per method and size (>= 3).")] = 40,
+    repeats: Annotated[int, typer.Option(help="Trainings timed per regression method and size.")] = 7,
+) -> None:
+    """ms per frame and ms to train of 2DR and 3DR (and the baselines' ms per frame) at 256^2 and 512^2."""
+    from twin.bench import report
+    from twin.tracking import TrackingInputError
+    from twin.tracking.bench import bench_tracking as measure
+
+    try:
+        result = measure(frames, repeats)
+    except TrackingInputError as error:
+        _fail(str(error), 2)
+    report(result, out)
+
+
+@bench_app.command("surface")
+def bench_surface(
+    out: Annotated[Optional[Path], typer.Option("--out", help="JSON file to write.")] = None,
+    scenario: Annotated[Optional[Path], typer.Option(help="Scenario with [kinect] and [surface].")] = None,
+    frames: Annotated[int, typer.Option(help="Frame sets also run through the faithful path (>= 2).")] = 8,
+    lle_frames: Annotated[int, typer.Option(help="Frames Algorithm 2 is fitted on (>= 40).")] = 1800,
+) -> None:
+    """ms per frame of each surface stage, faithful and fast, their voxel IoU, and the LLE fit time."""
+    from twin.bench import report
+    from twin.surface.bench import bench_surface as measure
+
+    try:
+        result = measure(scenario, frames, lle_frames)
+    except ValueError as error:
+        _fail(str(error), 2)
+    report(result, out)
+
+
 @app.command()
 def view(run_dir: Annotated[Path, typer.Argument(help="A run folder with recording.rrd.")]) -> None:
     """Open a run's recording in the Rerun viewer."""

@@ -48,10 +48,21 @@ def default_out_dir(scenario: Scenario) -> Path:
     return Path("runs") / f"{scenario.scenario.name}-{datetime.now():%Y%m%d-%H%M%S}"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux), else what platform knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine() -> dict[str, object]:
     """Where a figure was measured."""
     import os
-    return {"node": platform.node(), "processor": platform.processor() or platform.machine(),
+    return {"node": platform.node(), "processor": cpu_model(),
             "cpus": os.cpu_count(), "python": platform.python_version(), "mujoco": mujoco.__version__,
             "twin": twin.__version__}
 

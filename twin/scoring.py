@@ -85,6 +85,7 @@ def surface_metrics(estimates: dict[str, np.ndarray], gt_t_s: np.ndarray, gt_cen
         "pearson_feature": _abs_pearson(estimates["surface_surrogate"], si),
         "pearson_volume": _abs_pearson(estimates["surface_volume_m3"], si),
         "pearson_area": _abs_pearson(estimates["surface_area_m2"], si),
+        "pearson_pca1": _abs_pearson(estimates["surface_pca1"], si) if "surface_pca1" in estimates else None,
     }
     variants = {"feature": "surface_tumor_center_m", "feature_single": "surface_tumor_center_single_m",
                 "feature_causal": "surface_tumor_center_causal_m", "marker": "marker_tumor_center_m"}
@@ -99,7 +100,10 @@ def surface_metrics(estimates: dict[str, np.ndarray], gt_t_s: np.ndarray, gt_cen
             out[f"frames_unestimated_{name}"] = errors["frames_unestimated"]
     if "marker_surrogate_m" in estimates:
         out["pearson_marker"] = _abs_pearson(estimates["marker_surrogate_m"], si)
-        out["pearson_markers"] = [_abs_pearson(estimates["marker_surrogates_m"][:, k], si)
-                                  for k in range(estimates["marker_surrogates_m"].shape[1])]
+        surrogates = estimates["marker_surrogates_m"]
+        out["pearson_markers"] = [_abs_pearson(surrogates[:, k], si) for k in range(surrogates.shape[1])]
+        # the paper's Fig. 8: each marker's principal-motion range (its PCA on the training part)
+        out["marker_principal_range_mm"] = [float(np.nanmax(c) - np.nanmin(c)) * 1e3 if np.isfinite(c).any() else None
+                                            for c in surrogates.T]
     out["frames_test"] = int(test.sum())
     return out

@@ -25,6 +25,7 @@ Errors: bad input raises `SurfaceInputError` (a ValueError), one line.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -151,6 +152,8 @@ class SurfaceFeatures:
     """(n, n_pca) PCA scores of every frame."""
     n_fit: int
     """Frames the embeddings were fitted on (from the start)."""
+    s_lle_fit: float = float("nan")
+    """Wall time of Algorithm 2's fit, s."""
 
 
 def surface_features(grids: list[VoxelGrid], params: SurfaceParams = SurfaceParams()) -> SurfaceFeatures:
@@ -160,7 +163,9 @@ def surface_features(grids: list[VoxelGrid], params: SurfaceParams = SurfacePara
     physical = physical_features(vectors, box)
     n = len(vectors)
     n_fit = n if params.lle_fit == "sequence" else round(params.correlation.train_fraction * n)
+    started = time.perf_counter()
     lle = fit_lle(vectors[:n_fit], params.lle)
+    s_lle_fit = time.perf_counter() - started
     psi = lle.psi if n_fit == n else np.vstack([lle.psi, lle.transform(vectors[n_fit:])])
     pca = fit_pca(vectors[:n_fit], params.n_pca)
     scores = pca.scores
@@ -168,7 +173,7 @@ def surface_features(grids: list[VoxelGrid], params: SurfaceParams = SurfacePara
         scores = np.vstack([scores, pca.transform(vectors[n_fit:])])
     gamma = feature_vector(physical.volume_m3, physical.area_m2, psi, lle.d)
     return SurfaceFeatures(box=box, physical=physical, lle=lle, psi=psi, gamma=gamma, pca=pca,
-                           pca_scores=scores, n_fit=n_fit)
+                           pca_scores=scores, n_fit=n_fit, s_lle_fit=s_lle_fit)
 
 
 @dataclass

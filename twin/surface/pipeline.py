@@ -262,6 +262,7 @@ def estimate_tumor(t_s: np.ndarray, grids: list[VoxelGrid], label_t_s: np.ndarra
         "surface_t_s": t_s, "surface_features": features.gamma, "surface_psi": features.psi,
         "surface_volume_m3": features.physical.volume_m3, "surface_area_m2": features.physical.area_m2,
         "surface_surrogate": r,
+        "surface_pca1": features.pca_scores[:, 0],
         "surface_tumor_center_m": ev.two_phase.predict(r, ev.phase_offline),
         "surface_tumor_center_causal_m": ev.two_phase.predict(r, ev.phase_causal),
         "surface_tumor_center_single_m": ev.single.predict(r),
@@ -269,7 +270,8 @@ def estimate_tumor(t_s: np.ndarray, grids: list[VoxelGrid], label_t_s: np.ndarra
         "surface_is_test": np.arange(n) >= n_train,
     }
     info: dict[str, object] = {"frames": n, "frames_train": n_train, "lle_d": int(features.lle.d),
-                               "lle_dimension_used": j + 1, "template_box_voxels": int(features.box.n_voxels)}
+                               "lle_dimension_used": j + 1, "template_box_voxels": int(features.box.n_voxels),
+                               "s_lle_fit": features.s_lle_fit}
     if marker_t_s is not None and marker_centers_m is not None and len(marker_t_s):
         seen_t = np.isfinite(marker_t_s)
         m_t, m_c = np.asarray(marker_t_s)[seen_t], np.asarray(marker_centers_m)[seen_t]

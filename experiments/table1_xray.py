@@ -1,0 +1,424 @@
+"""Table 1 of the X-ray paper (seed 001, section 3) on the twin: ten virtual patients, three
+breathing patterns each, every tracker scored against the simulation's exact tumor center.
+
+The paper's data: ten patients' 4DCT-derived DRR sequences, patients 1-5 at 256x256 and 6-10
+at 512x512. Here a virtual patient is a tumor (lobe, equivalent radius, shape: spheroid or
+seeded convex polytope, X-ray contrast) with its own breathing amplitude and period
+(`PATIENTS`), patients 1-5 imaged at 256x256 and 6-10 at 512x512 (xray.size_px). Each has
+one regular breathing pattern (Lujan, as scenes/regular.toml) and two irregular ones
+(per-cycle random period and amplitude, baseline drift; `PATTERNS`), each with its own
+scenario seed. Every sequence is scenes/regular.toml with these overrides, 8-bit images with
+quantum noise (photons) and added Gaussian noise (`NOISE_SIGMA` on the line integral), only the
+X-ray pair and [tracking] (no Kinect, markers or surface pipeline), `--frames` pairs at the
+scenario's X-ray rate (default 900, the paper's sequence length; duration_s = (frames - 1) /
+rate_hz), run with twin.run.run_scenario.
+
+The error is the paper's: the Euclidean distance between the estimated and the true 3D
+tumor center (mass center of the moved tumor), in detector pixels at the isocenter (each
+sequence's own pixel: pitch x sad / sdd, 1.04 mm at 256, 0.52 mm at 512) and in mm.
+Frame 0 (training, the known initial position) and frames a method flags as lost are left out
+of the errors; the lost share of frames 1.. is the failure rate. As a check on the loss detector
+(twin.tracking.failure), `err3d_px_mean_with_lost` is the mean error over frames 1.. that have an
+estimate, flagged lost or not (rules 2-3 flag a frame and track on; rule 1 leaves NaN). Figures are pooled over the
+frames of the sequences in a row (sequences have equal length); the paper's "average" (its
+text: 2DR 1.05 px) is the mean of its per-patient means, which the per-patient table gives.
+Total displacement: the largest distance of the true center from its first position, px
+(metrics.json `xray.gt_displacement_px`), averaged over a patient's sequences.
+
+A polytope patient's three sequences have three different polytopes: the scenario seed draws
+both the polytope and the breathing irregularity (twin.phantom.sim.Phantom).
+
+Writes OUT/table1.csv (one row per sequence x method: the metrics.json `xray` figures and the
+pooled ones) and OUT/table1.md (the paper's layout: patients x methods, mean +- std px and the
+total displacement; then per method over all, 256 and 512 sequences: mean +- std px and mm,
+median, p95, failure rate, ms per frame, ms to train; the CPU, the git revision and the
+command). Run folders go to OUT/runs/<frames>f/<sequence>/ (gitignored); a finished folder
+whose scenario.toml is unchanged is reused, so an interrupted table resumes; a sequence that
+fails is recorded with its error and the others go on.
+
+Run: `python experiments/table1_xray.py [--frames N] [--workers K] [--patients p01,p06]
+[--patterns regular,irregular_a] [--out DIR]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.config import Scenario, ScenarioError, load_scenario, scenario_to_toml
+from twin.groundtruth import load_gt
+from twin.run import machine
+
+ROOT = Path(__file__).resolve().parents[1]
+REGULAR = ROOT / "scenes" / "regular.toml"
+OUT = ROOT / "experiments" / "results" / "table1"
+METHODS = ("2dr", "3dr", "of", "phog", "template")
+"""The paper's columns: 3DR, 2DR, OF, PHOG; its Pl1 is replaced by the NCC template tracker."""
+BITS = 8
+"""Gray levels of the images, bits (the paper's DRRs are 8-bit)."""
+NOISE_SIGMA = 0.01
+"""Added white Gaussian noise on the line-integral image (xray.noise_sigma; scenes/regular.toml's)."""
+
+
+@dataclass(frozen=True)
+class Patient:
+    """A virtual patient: its tumor, its breathing amplitude and period, its detector size."""
+
+    name: str
+    lobe: str
+    """tumor.lobe (twin.config.Lobe)."""
+    radius_mm: float
+    """tumor.radius_mm: equivalent-sphere radius, mm."""
+    shape: str
+    """tumor.shape: spheroid or polytope."""
+    contrast: float
+    """tumor.contrast: attenuation as a fraction from lung (0) to soft tissue (1)."""
+    size_px: int
+    """xray.size_px: detector rows = columns, px."""
+    tumor_si_mm: float
+    """breathing.tumor_si_mm: peak-to-peak SI motion, mm."""
+    tumor_ap_mm: float
+    """breathing.tumor_ap_mm: peak-to-peak AP motion, mm."""
+    period_s: float
+    """breathing.period_s: nominal period, s."""
+
+
+PATIENTS = (
+    Patient("p01", "right_lower", 12.0, "spheroid", 0.8, 256, 12.0, 4.0, 4.0),
+    Patient("p02", "right_upper", 8.0, "polytope", 0.6, 256, 8.0, 3.0, 3.5),
+    Patient("p03", "right_middle", 15.0, "spheroid", 0.5, 256, 10.0, 3.0, 4.5),
+    Patient("p04", "left_lower", 10.0, "polytope", 0.7, 256, 16.0, 5.0, 4.0),
+    Patient("p05", "left_upper", 18.0, "polytope", 0.9, 256, 6.0, 2.0, 5.0),
+    Patient("p06", "right_lower", 9.0, "polytope", 0.5, 512, 15.0, 4.0, 4.0),
+    Patient("p07", "right_upper", 14.0, "spheroid", 0.7, 512, 10.0, 3.0, 3.5),
+    Patient("p08", "right_middle", 11.0, "polytope", 0.8, 512, 12.0, 4.0, 4.5),
+    Patient("p09", "left_lower", 16.0, "spheroid", 0.6, 512, 18.0, 5.0, 4.0),
+    Patient("p10", "left_upper", 7.0, "polytope", 0.9, 512, 8.0, 3.0, 5.0),
+)
+"""Ten patients: every lobe twice, radii 7-18 mm, spheroids and polytopes, contrasts 0.5-0.9
+(fraction from lung to soft tissue), SI motion 6-18 mm peak-to-peak (the paper's mean total
+displacement, 8.5 px at 256 and 19.2 px at 512, is about 9-10 mm); 1-5 at 256, 6-10 at 512."""
+
+PATTERNS = {
+    "regular": {"model": "lujan"},
+    "irregular_a": {"model": "irregular", "period_cv": 0.15, "amplitude_cv": 0.15, "drift_mm_per_min": 0.0},
+    "irregular_b": {"model": "irregular", "period_cv": 0.25, "amplitude_cv": 0.25, "drift_mm_per_min": 2.0},
+}
+"""Breathing patterns: [breathing] overrides (the regular one is scenes/regular.toml's Lujan)."""
+
+
+@dataclass(frozen=True)
+class Sequence:
+    patient: Patient
+    pattern: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.patient.name}_{self.pattern}"
+
+
+def sequences(patients=PATIENTS, patterns=tuple(PATTERNS)) -> list[Sequence]:
+    """Every patient x pattern, seed = 100 x patient number + the pattern's index in PATTERNS
+    (a sequence is the same whichever subset is run)."""
+    return [Sequence(p, pattern, 100 * (PATIENTS.index(p) + 1) + list(PATTERNS).index(pattern))
+            for p in patients for pattern in patterns]
+
+
+def scenario_for(seq: Sequence, frames: int) -> Scenario:
+    """scenes/regular.toml with the sequence's tumor, breathing, detector and `frames` X-ray pairs;
+    only the X-ray pair and the trackers (every method of METHODS). ScenarioError on bad values."""
+    if frames < 2:
+        raise ScenarioError(f"frames = {frames}: need at least 2 (one to train on, one to track)")
+    rate_hz = load_scenario(REGULAR).xray.rate_hz
+    p = seq.patient
+    overrides = {
+        "scenario.name": seq.name, "scenario.seed": seq.seed, "scenario.duration_s": (frames - 1) / rate_hz,
+        # Ground truth at the X-ray rate: every X-ray frame has its GT sample (and gt.npz stays small).
+        "scenario.gt_rate_hz": rate_hz,
+        "tumor.lobe": p.lobe, "tumor.radius_mm": p.radius_mm, "tumor.shape": p.shape, "tumor.contrast": p.contrast,
+        "breathing.tumor_si_mm": p.tumor_si_mm, "breathing.tumor_ap_mm": p.tumor_ap_mm, "breathing.period_s": p.period_s,
+        **{f"breathing.{k}": v for k, v in PATTERNS[seq.pattern].items()},
+        "xray.size_px": p.size_px, "xray.bits": BITS, "xray.noise_sigma": NOISE_SIGMA,
+        "tracking.methods": list(METHODS),
+        "kinect": None, "markers": None, "surface": None,
+    }
+    return load_scenario(REGULAR, overrides)
+
+
+def frame_errors_m(run_dir: Path, method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of a run: (errors (F,) m over the scored frames: not frame 0, not lost; errors (G,) m over
+    frames 1.. with a finite estimate, lost or not; lost (T-1,) bool)."""
+    est = np.load(run_dir / "estimates.npz")
+    gt = load_gt(run_dir / "gt.npz")
+    t_s = est["xray_t_s"]
+    at = np.clip(np.searchsorted(gt["t_s"], t_s - 1e-9), 0, len(gt["t_s"]) - 1)
+    if not np.allclose(gt["t_s"][at], t_s, atol=1e-9, rtol=0.0):
+        raise ValueError(f"{run_dir}: gt.npz has no sample at some X-ray times (gt_rate_hz must be a multiple of rate_hz)")
+    lost = est[f"xray_{method}_lost"].astype(bool)
+    scored = ~lost
+    scored[0] = False
+    err_m = np.linalg.norm(est[f"xray_{method}_center_m"] - gt["tumor_center_m"][at], axis=1)
+    estimated = np.isfinite(err_m)
+    estimated[0] = False
+    return err_m[scored], err_m[estimated], lost[1:]
+
+
+def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
+    """Run one sequence (or reuse its finished run folder); returns {"sequence", "rows" (one per
+    method), "errors_px" and "errors_mm" (method -> (F,) scored-frame errors), "errors_all_px"
+    (method -> errors of frames 1.. with an estimate), "lost" (method -> (T-1,) bool), "wall_s"
+    (of this call), "run_wall_s" (metrics.json's), "reused", "status"}. A run that fails is a
+    result with its one-line status and no rows."""
+    from twin.run import run_scenario
+
+    scenario = scenario_for(seq, frames)
+    out_dir = runs_dir / f"{frames}f" / seq.name
+    started = time.perf_counter()
+    reused = ((out_dir / "status").is_file() and (out_dir / "status").read_text() == "ok\n"
+              and (out_dir / "scenario.toml").read_text() == scenario_to_toml(scenario))
+    result = {"sequence": seq, "rows": [], "errors_px": {}, "errors_mm": {}, "errors_all_px": {}, "lost": {},
+              "status": "ok"}
+    if not reused:
+        try:
+            run_scenario(scenario, out_dir, rerun="none")
+        except Exception as error:  # noqa: BLE001 -- a failed sequence is a row, not a lost table
+            result["status"] = f"error: {str(error).splitlines()[0] if str(error) else type(error).__name__}"
+    result["wall_s"] = time.perf_counter() - started
+    result["reused"] = reused
+    if result["status"] != "ok" or not (out_dir / "metrics.json").is_file():
+        result["status"] = result["status"] if result["status"] != "ok" else "error: no metrics.json"
+        return result
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    xray = metrics["xray"]
+    px_mm = xray["px_at_isocenter_mm"]
+    result["run_wall_s"] = metrics["run"]["wall_s"]
+    for method in METHODS:
+        m = xray[method]
+        err_m, err_all_m, lost = frame_errors_m(out_dir, method)
+        err_mm = err_m * 1e3
+        if err_mm.size and m["err3d_mm_mean"] is not None and not np.isclose(err_mm.mean(), m["err3d_mm_mean"],
+                                                                             rtol=1e-9, atol=1e-12):
+            raise ValueError(f"{out_dir}: {method} errors from estimates.npz ({err_mm.mean()} mm) differ from "
+                             f"metrics.json ({m['err3d_mm_mean']} mm)")
+        result["errors_mm"][method], result["errors_px"][method], result["lost"][method] = err_mm, err_mm / px_mm, lost
+        result["errors_all_px"][method] = err_all_m * 1e3 / px_mm
+        p = seq.patient
+        result["rows"].append({
+            "sequence": seq.name, "patient": p.name, "pattern": seq.pattern, "seed": seq.seed, "size_px": p.size_px,
+            "lobe": p.lobe, "radius_mm": p.radius_mm, "shape": p.shape, "contrast": p.contrast,
+            "tumor_si_mm": p.tumor_si_mm, "method": method, "frames": len(lost) + 1,
+            "frames_scored": m["frames_scored"], "px_at_isocenter_mm": px_mm,
+            "err3d_px_mean": m["err3d_px_mean"], "err3d_px_std": m["err3d_px_std"],
+            "err3d_px_median": m["err3d_px_median"],
+            "err3d_px_p95": float(np.percentile(err_mm, 95) / px_mm) if err_mm.size else None,
+            "err3d_mm_mean": m["err3d_mm_mean"], "err3d_mm_p95": m["err3d_mm_p95"],
+            "err2d_px_mean_view0": m["err2d_px_mean"][0] if m["err2d_px_mean"] else None,
+            "err2d_px_mean_view1": m["err2d_px_mean"][1] if m["err2d_px_mean"] else None,
+            "err3d_px_mean_with_lost": float(err_all_m.mean() * 1e3 / px_mm) if err_all_m.size else None,
+            "failure_rate": m["failure_rate"], "ms_per_frame": m["ms_per_frame"], "ms_train": m["ms_train"],
+            "gt_displacement_px": xray["gt_displacement_px"], "xray_flags": ";".join(xray.get("flags", [])),
+            "error": m.get("error", ""),
+        })
+    return result
+
+
+def pooled(results: list[dict], method: str) -> dict:
+    """One method's figures pooled over the scored frames of `results` (module docstring)."""
+    ok = [r for r in results if r["status"] == "ok"]
+    px = np.concatenate([r["errors_px"][method] for r in ok]) if ok else np.empty(0)
+    mm = np.concatenate([r["errors_mm"][method] for r in ok]) if ok else np.empty(0)
+    lost = np.concatenate([r["lost"][method] for r in ok]) if ok else np.empty(0, bool)
+    with_lost = np.concatenate([r["errors_all_px"][method] for r in ok]) if ok else np.empty(0)
+    rows = [row for r in ok for row in r["rows"] if row["method"] == method]
+    timed = [row["ms_per_frame"] for row in rows if row["ms_per_frame"] is not None]
+    trained = [row["ms_train"] for row in rows if row["ms_train"] is not None]
+    nan = float("nan")
+    return {
+        "sequences": len(ok), "sequences_failed": len(results) - len(ok), "frames_scored": int(px.size),
+        "err3d_px_mean": float(px.mean()) if px.size else nan, "err3d_px_std": float(px.std()) if px.size else nan,
+        "err3d_px_median": float(np.median(px)) if px.size else nan,
+        "err3d_px_p95": float(np.percentile(px, 95)) if px.size else nan,
+        "err3d_mm_mean": float(mm.mean()) if mm.size else nan, "err3d_mm_std": float(mm.std()) if mm.size else nan,
+        "err3d_mm_median": float(np.median(mm)) if mm.size else nan,
+        "err3d_mm_p95": float(np.percentile(mm, 95)) if mm.size else nan,
+        "failure_rate": float(lost.mean()) if lost.size else nan,
+        "err3d_px_mean_with_lost": float(with_lost.mean()) if with_lost.size else nan,
+        "ms_per_frame": float(np.mean(timed)) if timed else nan, "ms_train": float(np.mean(trained)) if trained else nan,
+        "gt_displacement_px": float(np.mean([r["rows"][0]["gt_displacement_px"] for r in ok])) if ok else nan,
+    }
+
+
+def summary(results: list[dict]) -> dict[str, dict[str, dict]]:
+    """group ("all", "256", "512") -> method -> pooled figures (a size group only when both sizes ran)."""
+    groups = {"all": results, **{str(s): [r for r in results if r["sequence"].patient.size_px == s] for s in (256, 512)}}
+    return {g: {m: pooled(rs, m) for m in METHODS} for g, rs in groups.items()
+            if rs and (g == "all" or len(rs) < len(results))}
+
+
+def _git_revision() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return rev + ("+uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _pm(mean: float, std: float, failure_rate: float = 0.0) -> str:
+    """mean ± std, and the lost share when above 5 % ("—" when no frame was scored)."""
+    lost = f" ({failure_rate:.0%} lost)" if failure_rate > 0.05 else ""
+    return ("—" if not np.isfinite(mean) else f"{mean:.2f} ± {std:.2f}") + lost
+
+
+def _num(value: float, digits: int = 2) -> str:
+    return "—" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def markdown(results: list[dict], frames: int, workers: int, command: str) -> str:
+    """table1.md: the paper's per-patient layout, then the per-method summary (module docstring)."""
+    groups = summary(results)
+    m = machine()
+    px_mm = {r["sequence"].patient.size_px: r["rows"][0]["px_at_isocenter_mm"] for r in results if r["rows"]}
+    lines = [
+        "# Table 1 of the X-ray paper on the twin",
+        "",
+        f"{len(results)} sequences ({len({r['sequence'].patient.name for r in results})} patients x "
+        f"{len({r['sequence'].pattern for r in results})} breathing patterns), {frames} X-ray pairs each, "
+        f"{BITS}-bit, noise_sigma {NOISE_SIGMA}. 3D error: distance between the estimated and the true tumor "
+        "center, in detector pixels at the isocenter ("
+        + ", ".join(f"{mm:.3f} mm at {s}x{s}" for s, mm in sorted(px_mm.items())) + ") and mm; "
+        "frame 0 (training) and lost frames excluded; pooled over frames. \"Lost frames too\": the mean over "
+        "frames 1.. with an estimate, flagged lost or not (a high failure rate with a small error there is the "
+        "loss detector's false alarms, not a lost tumor). ms per frame: mean of the "
+        f"sequences' means, on {m['processor']} ({m['cpus']} cpus, {m['node']}), {workers} sequence(s) at a time.",
+        "",
+        f"git {_git_revision()}; twin {m['twin']}, python {m['python']}, mujoco {m['mujoco']}; `{command}`",
+        "",
+        "## Per patient (the paper's layout): 3D error mean ± std, px (and the share of frames lost, when > 5 %)",
+        "",
+        "| patient | size | tumor | " + " | ".join(METHODS) + " | total displacement px |",
+        "|---|---|---|" + "---|" * len(METHODS) + "---|",
+    ]
+    for patient in dict.fromkeys(r["sequence"].patient for r in results):
+        rs = [r for r in results if r["sequence"].patient == patient]
+        cells = [pooled(rs, method) for method in METHODS]
+        tumor = f"{patient.lobe} {patient.shape} r{patient.radius_mm:g} mm c{patient.contrast:g}"
+        failed = sum(r["status"] != "ok" for r in rs)
+        lines.append(f"| {patient.name}{f' ({failed} failed)' if failed else ''} | {patient.size_px} | {tumor} | "
+                     + " | ".join(_pm(c["err3d_px_mean"], c["err3d_px_std"], c["failure_rate"]) for c in cells)
+                     + f" | {_num(cells[0]['gt_displacement_px'])} |")
+    lines += ["", "## Per method"]
+    for group, by_method in groups.items():
+        title = "all sequences" if group == "all" else f"{group}x{group} sequences"
+        lines += ["", f"### {title}", "",
+                  "| method | error px mean ± std | error mm mean ± std | median px | p95 px | median mm | p95 mm "
+                  "| failure rate | px mean, lost frames too | ms per frame | ms train | frames scored |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for method, f in by_method.items():
+            lines.append(f"| {method} | {_pm(f['err3d_px_mean'], f['err3d_px_std'])} | "
+                         f"{_pm(f['err3d_mm_mean'], f['err3d_mm_std'])} | {_num(f['err3d_px_median'])} | "
+                         f"{_num(f['err3d_px_p95'])} | {_num(f['err3d_mm_median'])} | {_num(f['err3d_mm_p95'])} | "
+                         f"{_num(f['failure_rate'], 3)} | {_num(f['err3d_px_mean_with_lost'])} | "
+                         f"{_num(f['ms_per_frame'], 1)} | {_num(f['ms_train'], 1)} | {f['frames_scored']} |")
+        displacement_px = by_method[METHODS[0]]["gt_displacement_px"]
+        lines.append(f"\nTotal displacement (mean over sequences): {_num(displacement_px)} px.")
+    failed = [r for r in results if r["status"] != "ok"]
+    if failed:
+        lines += ["", "## Failed sequences", ""] + [f"- {r['sequence'].name}: {r['status']}" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+CSV_FIELDS = ("sequence", "patient", "pattern", "seed", "size_px", "lobe", "radius_mm", "shape", "contrast",
+              "tumor_si_mm", "method", "status", "frames", "frames_scored", "px_at_isocenter_mm", "err3d_px_mean",
+              "err3d_px_std", "err3d_px_median", "err3d_px_p95", "err3d_mm_mean", "err3d_mm_p95",
+              "err2d_px_mean_view0", "err2d_px_mean_view1", "err3d_px_mean_with_lost", "failure_rate", "ms_per_frame", "ms_train",
+              "gt_displacement_px", "xray_flags", "error", "wall_s")
+
+
+def write_csv(results: list[dict], path: Path) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, CSV_FIELDS)
+        writer.writeheader()
+        for r in results:
+            if r["rows"]:
+                for row in r["rows"]:
+                    writer.writerow({**row, "status": r["status"], "wall_s": f"{r['run_wall_s']:.1f}"})
+            else:
+                p = r["sequence"].patient
+                writer.writerow({"sequence": r["sequence"].name, "patient": p.name, "pattern": r["sequence"].pattern,
+                                 "seed": r["sequence"].seed, "size_px": p.size_px, "status": r["status"],
+                                 "wall_s": f"{r['wall_s']:.1f}"})
+
+
+def run_table(seqs: list[Sequence], frames: int, out: Path, workers: int = 1, runs_dir: Path | None = None,
+              command: str = "") -> list[dict]:
+    """Run every sequence (`workers` at a time), write out/table1.csv and out/table1.md; returns the results."""
+    if frames < 2:
+        raise ScenarioError(f"frames = {frames}: need at least 2 (one to train on, one to track)")
+    if workers < 1:
+        raise ScenarioError(f"workers = {workers}: need at least 1")
+    for seq in seqs:  # every scenario valid before any run starts
+        scenario_for(seq, frames)
+    runs_dir = runs_dir or out / "runs"
+    out.mkdir(parents=True, exist_ok=True)
+
+    def report(result: dict) -> dict:
+        how = "reused" if result["reused"] else f"in {result['wall_s']:.1f} s"
+        print(f"{result['sequence'].name}: {result['status']} {how}", file=sys.stderr)
+        return result
+
+    if workers == 1:
+        results = [report(run_sequence(seq, frames, runs_dir)) for seq in seqs]
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(run_sequence, seq, frames, runs_dir) for seq in seqs]
+            results = [report(f.result()) for f in futures]
+    write_csv(results, out / "table1.csv")
+    (out / "table1.md").write_text(markdown(results, frames, workers, command))
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=900, help="X-ray pairs per sequence (>= 2; the paper: ~900)")
+    parser.add_argument("--workers", type=int, default=1, help="sequences run at once (processes)")
+    parser.add_argument("--patients", default=",".join(p.name for p in PATIENTS), help="comma-separated, e.g. p01,p06")
+    parser.add_argument("--patterns", default=",".join(PATTERNS), help="comma-separated, of: " + ", ".join(PATTERNS))
+    parser.add_argument("--out", type=Path, default=OUT, help="folder of table1.md, table1.csv and runs/")
+    args = parser.parse_args(argv)
+    by_name = {p.name: p for p in PATIENTS}
+
+    def fail(message: str) -> None:
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+    patients = [by_name.get(n) for n in args.patients.split(",")]
+    patterns = args.patterns.split(",")
+    if None in patients:
+        fail(f"--patients {args.patients!r}: allowed {', '.join(by_name)}")
+    if any(p not in PATTERNS for p in patterns):
+        fail(f"--patterns {args.patterns!r}: allowed {', '.join(PATTERNS)}")
+    command = "python experiments/table1_xray.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    try:
+        results = run_table(sequences(patients, patterns), args.frames, args.out, args.workers, command=command.strip())
+    except ScenarioError as error:
+        fail(str(error))
+    for group, by_method in summary(results).items():
+        print(group + ": " + ", ".join(f"{m} {f['err3d_px_mean']:.2f} px" for m, f in by_method.items()), file=sys.stderr)
+    print(f"wrote {args.out / 'table1.md'} and {args.out / 'table1.csv'}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""experiments/table1_xray.py (the X-ray paper's Table 1, section 3, on the twin): its code path
+on two short 256x256 sequences of patient p01, with real runs (twin.run.run_scenario)."""
+
+import csv
+import importlib.util
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from twin.groundtruth import load_gt
+
+spec = importlib.util.spec_from_file_location("table1_xray", ROOT / "experiments" / "table1_xray.py")
+table1 = importlib.util.module_from_spec(spec)
+sys.modules["table1_xray"] = table1  # dataclasses look their module up by name
+spec.loader.exec_module(table1)
+
+FRAMES = 16
+"""3 s at 5 Hz: from end-exhale through end-inhale (at 2 s for p01's 4 s period) and back part way."""
+
+BOUND_PX = 2.0
+"""Largest mean 3D error allowed to 2DR and 3DR, px at the isocenter (2.08 mm at 256x256). The
+geometry is exact on the twin (the trackers back-project through the same P as the truth), so
+what is left is the regression's own error: the paper measured 1.63 px on average at 256x256.
+A tracker that stood still would score the mean displacement, checked below to be over twice
+this bound on these frames, so the bound tells tracking from not tracking."""
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("table1")
+    p01 = table1.PATIENTS[0]
+    assert p01.size_px == 256
+    seqs = table1.sequences([p01], ["regular", "irregular_b"])
+    return out, seqs, table1.run_table(seqs, FRAMES, out)
+
+
+def test_every_sequence_and_method_has_a_row(table):
+    out, seqs, results = table
+    assert [r["status"] for r in results] == ["ok", "ok"]
+    with (out / "table1.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert sorted((r["sequence"], r["method"]) for r in rows) == sorted(
+        (s.name, m) for s in seqs for m in table1.METHODS)
+    assert all(int(r["frames"]) == FRAMES for r in rows)
+    md = (out / "table1.md").read_text()
+    per_method = md.split("## Per method")[1]
+    for method in table1.METHODS:
+        assert per_method.count(f"\n| {method} | ") == 1, method
+    assert "\n| p01 | 256 | " in md.split("## Per method")[0]  # the paper's per-patient row
+    assert "1.042 mm at 256x256" in md  # the pixel size at the isocenter is stated
+
+
+def test_regression_trackers_are_finite_and_within_the_bound(table):
+    out, seqs, results = table
+    figures = table1.summary(results)["all"]
+    standing_still_px = []
+    for seq in seqs:
+        gt = load_gt(out / "runs" / f"{FRAMES}f" / seq.name / "gt.npz")
+        px_mm = results[0]["rows"][0]["px_at_isocenter_mm"]
+        standing_still_px.append(np.linalg.norm(gt["tumor_center_m"][1:] - gt["tumor_center_m"][0], axis=1) * 1e3 / px_mm)
+    assert np.mean(np.concatenate(standing_still_px)) > 2 * BOUND_PX
+    for method in ("2dr", "3dr"):
+        f = figures[method]
+        # Most frames are scored (not flagged lost), and every figure is a number.
+        assert f["frames_scored"] >= 0.8 * 2 * (FRAMES - 1), (method, f)
+        assert all(np.isfinite(f[k]) for k in ("err3d_px_mean", "err3d_px_std", "err3d_px_median", "err3d_px_p95",
+                                               "err3d_mm_mean", "ms_per_frame", "ms_train")), (method, f)
+        assert f["err3d_px_mean"] < BOUND_PX, (method, f)
+        assert f["err3d_mm_mean"] == pytest.approx(f["err3d_px_mean"] * 1.0416667, rel=1e-6)
+
+
+def test_bad_frames_is_one_line_error(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        table1.main(["--frames", "1", "--out", "unused"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: frames = 1: need at least 2") and err.count("\n") == 1
+    with pytest.raises(SystemExit):
+        table1.main(["--patients", "p11"])
+    assert capsys.readouterr().err.startswith("error: --patients 'p11': allowed p01")
