@@ -147,6 +147,7 @@ def test_kinect_and_marker_observations(run_dir):
     markers = dict(np.load(run_dir / "obs" / "markers.npz"))
     C, T = kinect["t_s"].shape
     assert C == 2 and kinect["depth_m"].shape == (C, T, 424, 512) and kinect["depth_m"].dtype == np.float32
+    assert kinect["color"].shape == (C, T, 424, 512, 3) and kinect["color"].dtype == np.uint8
     assert abs(T - 2.0 * 30) <= 2  # 30 Hz for 2 s, each unit on its own clock
     assert np.allclose(kinect["K"], [[365.5, 0, 254.9], [0, 365.5, 205.4], [0, 0, 1]])
     assert np.all(np.diff(kinect["t_s"], axis=1) > 0)

@@ -743,8 +743,8 @@ class KinectLog:
 
     times: (C, T) the units' frame timestamps (frame_times); world_from_cam_est: (C, 4, 4)
     the calibrated poses (NaN for a unit whose calibration failed). Frames not yet taken
-    read as depth 0 and t_s NaN. Memory: C x T x 424 x 512 x 4 bytes (52 MB per second of a
-    30 Hz pair), allocated as frames arrive.
+    read as depth 0 and t_s NaN. Memory: C x T x 424 x 512 x 7 bytes (depth and color, 91 MB
+    per second of a 30 Hz pair), allocated as frames arrive.
     """
 
     def __init__(self, rig: KinectRig, times: np.ndarray, world_from_cam_est: np.ndarray):
@@ -761,17 +761,20 @@ class KinectLog:
         if abs(frame.t_s - self._times[camera, index]) > 1e-9:
             raise ValueError(f"frame at t = {frame.t_s} s is not unit {camera}'s frame {index} "
                              f"(t = {self._times[camera, index]} s)")
-        self._frames[(camera, index)] = frame.depth_m
+        self._frames[(camera, index)] = (frame.depth_m, frame.color)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """t_s (C, T) s, depth_m (C, T, H, W) float32 m (0 invalid), K (3, 3), world_from_cam_true
-        (C, 4, 4), world_from_cam_est (C, 4, 4)."""
+        """t_s (C, T) s, depth_m (C, T, H, W) float32 m (0 invalid), color (C, T, H, W, 3) uint8
+        (registered to the depth), K (3, 3), world_from_cam_true (C, 4, 4), world_from_cam_est
+        (C, 4, 4)."""
         c, t = self._times.shape
         intr = self._rig.intrinsics
         depth = np.zeros((c, t, intr.height_px, intr.width_px), np.float32)
+        color = np.zeros((c, t, intr.height_px, intr.width_px, 3), np.uint8)
         t_s = np.full((c, t), np.nan)
-        for (camera, index), d in self._frames.items():
+        for (camera, index), (d, rgb) in self._frames.items():
             depth[camera, index] = d
+            color[camera, index] = rgb
             t_s[camera, index] = self._times[camera, index]
-        return {"t_s": t_s, "depth_m": depth, "K": intr.K, "world_from_cam_true": self._rig.world_from_cam.copy(),
-                "world_from_cam_est": self._est.copy()}
+        return {"t_s": t_s, "depth_m": depth, "color": color, "K": intr.K,
+                "world_from_cam_true": self._rig.world_from_cam.copy(), "world_from_cam_est": self._est.copy()}

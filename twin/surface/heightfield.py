@@ -37,6 +37,35 @@ class HeightFieldParams:
     """Columns with fewer points (a plane needs 3) are filled like unseen ones."""
 
 
+def _spikes(height: np.ndarray, spike_m: float) -> np.ndarray:
+    """Flying pixels that pass the segmentation stand as spikes over the skin (the faithful
+    path's outlier removal drops them): a column far above the median of its 8 neighbours
+    is one (measured: one such column at the rim raised a 10 s run's template box from 0.45
+    to 1.55 million voxels). A column with fewer than 3 seen neighbours (at the rim) has no
+    median to speak of: it is a spike when it stands above the skin's 99th percentile."""
+    padded = np.pad(height, 1, constant_values=np.nan)
+    nx, ny = height.shape
+    stack = np.stack([padded[i:i + nx, j:j + ny] for i in range(3) for j in range(3) if (i, j) != (1, 1)])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods
+        median = np.nanmedian(stack, axis=0)
+        supported = np.isfinite(stack).sum(axis=0) >= 3
+        return np.where(supported, height > median + spike_m, height > np.nanpercentile(height, 99) + spike_m)
+
+
+def _plane_height(m: dict[str, np.ndarray], min_points: int) -> np.ndarray:
+    """Height at each column center of the least-squares plane through its moment sums; NaN
+    with fewer than min_points points."""
+    A = np.stack([np.stack([m["n"], m["x"], m["y"]], -1), np.stack([m["x"], m["xx"], m["xy"]], -1),
+                  np.stack([m["y"], m["xy"], m["yy"]], -1)], -2)
+    rhs = np.stack([m["z"], m["zx"], m["zy"]], -1)
+    ok = m["n"] >= min_points
+    A[ok] += 1e-9 * np.eye(3)   # a tiny ridge keeps collinear points solvable (their mean then dominates)
+    out = np.full(m["n"].shape, np.nan)
+    out[ok] = np.linalg.solve(A[ok], rhs[ok][..., None])[:, 0, 0]
+    return out
+
+
 def _column_heights(points_m: np.ndarray, params: HeightFieldParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per (x, y) lattice column: (lo (2,), skin height at the column's center (nx, ny), NaN
     where the column is empty or its center is not under the skin, lowest point (nx, ny)).
@@ -44,7 +73,9 @@ def _column_heights(points_m: np.ndarray, params: HeightFieldParams) -> tuple[np
     The height is the column's least-squares plane z = a + b dx + c dy through its points
     (dx, dy from the column center) evaluated at the center, a: the mean of a flat column's
     points, and on a steep flank the skin's height above the center rather than that of
-    the column's highest point. A flank column whose plane passes its center below its
+    the column's highest point. (Fitting each plane to the 3 x 3 columns around, about the
+    faithful path's MLS neighbourhood, changed the regular scene's feature by nothing
+    measurable: test RMSE 0.534 vs 0.538 mm, |r| 0.9932 vs 0.9943, at 1.4x the time.) A flank column whose plane passes its center below its
     lowest point has its center outside the body."""
     h = params.voxel_m
     ij = np.floor(points_m[:, :2] / h).astype(np.int64)
@@ -52,26 +83,23 @@ def _column_heights(points_m: np.ndarray, params: HeightFieldParams) -> tuple[np
     ij -= lo
     nx, ny = ij.max(axis=0) + 3
     key = ij[:, 0] * ny + ij[:, 1]
-    n_cols = int(nx * ny)
     dx = points_m[:, 0] - (ij[:, 0] + lo[0] + 0.5) * h
     dy = points_m[:, 1] - (ij[:, 1] + lo[1] + 0.5) * h
     z = points_m[:, 2]
-    def total(w):
-        return np.bincount(key, weights=w, minlength=n_cols)
-    n = np.bincount(key, minlength=n_cols).astype(float)
-    sx, sy, sz = total(dx), total(dy), total(z)
-    A = np.stack([np.stack([n, sx, sy], -1), np.stack([sx, total(dx * dx), total(dx * dy)], -1),
-                  np.stack([sy, total(dx * dy), total(dy * dy)], -1)], -2)
-    b = np.stack([sz, total(z * dx), total(z * dy)], -1)
-    seen = n >= params.min_points
-    # a tiny ridge keeps columns with collinear points solvable (their mean then dominates)
-    A[seen] += 1e-9 * np.eye(3)
-    height = np.full(n_cols, np.nan)
-    height[seen] = np.linalg.solve(A[seen], b[seen][..., None])[:, 0, 0]
-    low = np.full(n_cols, np.inf)
+
+    def total(w=None):
+        return np.bincount(key, weights=w, minlength=int(nx * ny)).reshape(nx, ny)
+
+    own = total()
+    m = {"n": own, "x": total(dx), "y": total(dy), "xx": total(dx * dx), "xy": total(dx * dy),
+         "yy": total(dy * dy), "z": total(z), "zx": total(z * dx), "zy": total(z * dy)}
+    low = np.full(int(nx * ny), np.inf)
     np.minimum.at(low, key, z)
-    height[height < low - 1e-9] = np.nan
-    return lo, height.reshape(nx, ny), low.reshape(nx, ny)
+    low = low.reshape(nx, ny)
+    own_height = _plane_height(m, params.min_points)
+    inside = ~np.isnan(own_height) & (own_height >= low - 1e-9) & ~_spikes(own_height, params.spike_m)
+    height = np.where(inside, own_height, np.nan)
+    return lo, height, low
 
 
 def _fill(height: np.ndarray, footprint: np.ndarray) -> np.ndarray:
@@ -108,16 +136,6 @@ def waist_plane_z(footprint: np.ndarray, seen: np.ndarray, low: np.ndarray, para
 
 def _footprint(p: np.ndarray, params: HeightFieldParams):
     lo, height, low = _column_heights(p, params)
-    # Flying pixels that pass the segmentation stand as spikes over the skin (the faithful
-    # path's outlier removal drops them): a column far above the median of its neighbours
-    # is treated as unseen.
-    padded = np.pad(height, 1, constant_values=np.nan)
-    nx, ny = height.shape
-    stack = np.stack([padded[i:i + nx, j:j + ny] for i in range(3) for j in range(3)])
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods
-        median = np.nanmedian(stack, axis=0)
-    height[height > median + params.spike_m] = np.nan
     seen = ~np.isnan(height)
     footprint = ndimage.binary_fill_holes(ndimage.binary_closing(seen, np.ones((3, 3)), border_value=0) | seen)
     # The body is one connected footprint; stray columns (flying pixels that passed the

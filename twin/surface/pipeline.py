@@ -190,6 +190,22 @@ class SurfaceFrontEnd:
         return {name: float(np.mean(v)) for name, v in sorted(self.timing_ms.items()) if v}
 
 
+def frames_from_obs(kinect: dict[str, np.ndarray]):
+    """The DepthFrames of a run's obs/kinect.npz (`twin run --save-obs`) in arrival order, and
+    the CloudScene minus the couch's place (pass bed_from_world, a scene constant):
+
+        obs = dict(np.load("runs/reg/obs/kinect.npz"))
+        front = SurfaceFrontEnd(CloudScene(obs["world_from_cam_est"], obs["K"], bed_from_world))
+        for frame in frames_from_obs(obs):
+            front.push(frame)
+        front.finish()
+    """
+    t = kinect["t_s"]
+    order = sorted((float(t[c, k]), c, k) for c in range(t.shape[0]) for k in range(t.shape[1]) if np.isfinite(t[c, k]))
+    for t_s, c, k in order:
+        yield DepthFrame(t_s=t_s, camera=c, depth_m=kinect["depth_m"][c, k], color=kinect["color"][c, k])
+
+
 # --- stages 10-14 on the sequence --------------------------------------------------------------
 
 def resample(t_from_s: np.ndarray, values: np.ndarray, t_to_s: np.ndarray) -> np.ndarray:
