@@ -1,17 +1,23 @@
-"""The surface-voxel surrogate of the surface paper (seed 000), stages 9-14.
+"""The surface-voxel surrogate of the surface paper (seed 000), stages 1-14.
 
-Input: one closed triangle mesh per frame (the watertight skin model from Poisson, or any
-closed mesh), or, on the fast path, one `VoxelGrid` per frame. Output: the paper's
-features and models. Stages (one module each, each function names its algorithm/equation):
+Stages (one module each, each function names its equation, algorithm or figure):
 
+- `cloud`: 1. approximate synchronization and fusion with the calibrated extrinsics (eq.
+  1-2); 2. bilateral filter and statistical outlier removal; 3. ICP (eq. 3); 4. distance and
+  color segmentation; 5. moving least squares.
+- `watertight`: 6. boundary points (angle criterion) split into shoulder, waist and
+  abdominal end; 7. the watertight model (Fig. 3-4); 8. Poisson reconstruction.
 - `voxel`: 9. solid voxelization at 5 mm (`voxelize_mesh`); 10. Algorithm 1, the template
   bounding box and the frames' binary occupancy vectors (`occupancy_vectors`). The one
   statement of how voxel indices map to world axes is voxel.py's docstring.
+- `heightfield`: the fast path, stages 5-9 replaced by a height field over the couch.
 - `features`: 11. volume V and surface area S of the voxel model, and of the mesh.
 - `lle`: 12. Algorithm 2 (LLE, d from the eigenvalue contribution), eq. 4's Gamma, the PCA baseline.
 - `correlation`: 13. eq. 5, two polynomials split at the surrogate's peaks and valleys, the
   single-polynomial comparison, the causal phase detector, fit-on-first-part evaluation.
 - `marker`: 14. the same model driven by one marker's principal motion (Tables 2-3, Fig. 8).
+- `pipeline`: the composition: `SurfaceFrontEnd` (stages 1-9 online, frame by frame, fast
+  or faithful) and `estimate_tumor` (stages 10-14 on the sequence, with planning labels).
 
 From a notebook::
 
@@ -19,6 +25,8 @@ From a notebook::
     feats = surface_features(grids)                      # Alg. 1, V, S, Alg. 2, eq. 4
     corr = surface_correlation(feats, tumor_si_m, sample_rate_hz=30.0)
     corr.pearson_dims, corr.evaluation.rmse(), corr.evaluation.rmse("single")
+
+or from saved Kinect frames, see `pipeline.frames_from_obs`.
 
 Errors: bad input raises `SurfaceInputError` (a ValueError), one line.
 """

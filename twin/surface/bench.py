@@ -12,7 +12,9 @@ numpy sort is timed before and after as the machine's reference (compare runs by
 
 Returned keys: ms_per_frame_faithful, ms_per_frame_fast, ms_per_stage (each stage, both
 paths), voxel_iou_fast_vs_faithful (mean, min), s_lle_fit_1800 (named after lle_frames),
-frames, reference_ms / reference_ms_after. Goals (issue 5, this 2-core machine): faithful
+icp_ms and icp_per_frame_vs_once_max_deg / _mm (stage 3 run on each checked set: how far
+its correction of unit 1 is from the first set's, the one reused), frames,
+reference_ms / reference_ms_after. Goals (issue 5, this 2-core machine): faithful
 < 1000 ms, fast < 33 ms per frame, LLE fit for 1800 frames < 5 s.
 """
 
@@ -34,6 +36,7 @@ def _reference_ms() -> float:
 
 def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames: int = 1800) -> dict:
     from twin.config import load_scenario
+    from twin.run import machine
     from twin.phantom import Phantom
     from twin.sensors.calibration import ChessboardPlate, calibrate_rig
     from twin.sensors.kinect import KinectRig
@@ -94,6 +97,17 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     fit_lle(sequence, lle_params)
     s_lle = time.perf_counter() - started
 
+    # Stage 3 per frame vs once: how far each set's own ICP moves unit 1 from the first one's.
+    from twin.sensors.kinect import rotation_error_deg
+
+    icp_ms, icp_rot_deg, icp_shift_mm = [], [], []
+    for k in sorted(checked):
+        started = time.perf_counter()
+        own = icp_correction(sets[k], scene, params.cloud)
+        icp_ms.append((time.perf_counter() - started) * 1e3)
+        icp_rot_deg.append(rotation_error_deg(own[1, :3, :3], correction[1, :3, :3]))
+        icp_shift_mm.append(float(np.linalg.norm(own[1, :3, 3] - correction[1, :3, 3]) * 1e3))
+
     ms = {name: float(np.mean(v)) for name, v in sorted(timing.items())}
     return {
         "scenario": str(scenario.source), "frames": frames,
@@ -102,6 +116,9 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         "voxel_iou_fast_vs_faithful": float(np.mean(ious)), "voxel_iou_min": float(np.min(ious)),
         f"s_lle_fit_{lle_frames}": s_lle, "lle_voxels": int(vectors.shape[1]), "lle_varying_voxels": int(len(varying)),
         "lle_n_neighbors": lle_params.n_neighbors,
+        "icp_ms": float(np.mean(icp_ms)), "icp_per_frame_vs_once_max_deg": float(np.max(icp_rot_deg)),
+        "icp_per_frame_vs_once_max_mm": float(np.max(icp_shift_mm)),
         "reference_ms": reference, "reference_ms_after": _reference_ms(),
         "goals": {"ms_per_frame_faithful": 1000.0, "ms_per_frame_fast": 33.0, f"s_lle_fit_{lle_frames}": 5.0},
+        "machine": machine(),
     }

@@ -393,9 +393,12 @@ def thin(cloud: Cloud, voxel_m: float) -> Cloud:
 
 def surface_cloud(frames: Sequence[DepthFrame], scene: CloudScene, params: CloudParams = CloudParams(),
                   cam_correction: np.ndarray | None = None) -> Cloud:
-    """Stages 1-5 for one frame set: fuse (eq. 1-2) with the ICP correction (eq. 3), bilateral
-    filter, outlier removal, segmentation, thinning, MLS. Returns the smoothed thoracoabdominal
-    cloud with outward normals."""
+    """Stages 1-5 for one frame set: fuse (eq. 1-2) with the ICP correction (eq. 3) and the
+    bilateral filter, segmentation, thinning, outlier removal, MLS. Returns the smoothed
+    thoracoabdominal cloud with outward normals. The paper removes outliers before ICP and
+    segmentation; here it runs after them: ICP is computed once (`icp_correction`), and on
+    the whole scene the couch's points, which segmentation drops anyway, would be most of
+    its cost (70 ms on the segmented, thinned cloud)."""
     cloud = fuse(frames, scene, params.denoise, cam_correction)
     cloud = segment(cloud, scene, params.segment)
     cloud = remove_outliers(thin(cloud, params.downsample_m), params.denoise)
