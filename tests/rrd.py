@@ -60,3 +60,15 @@ def _vec3(cell: pa.Scalar) -> np.ndarray:
     the whole chunk's buffer.
     """
     return cell.values.flatten().to_numpy(zero_copy_only=False).reshape(-1, 3)
+
+
+def blueprint_view_names(path: Path) -> set[str]:
+    """The names of the views in the .rrd's (first) blueprint."""
+    reader = rr.chunk.RrdReader(path)
+    names: set[str] = set()
+    for chunk in reader.store(store=reader.blueprints()[0]).stream():
+        batch = chunk.to_record_batch()
+        for column in batch.schema.names:
+            if column.endswith("display_name"):
+                names.update(v for cell in batch.column(column).to_pylist() if cell for v in cell)
+    return names

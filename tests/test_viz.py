@@ -260,3 +260,20 @@ def test_connect_mode_streams_to_grpc_server() -> None:
             recorder.log_state(0, state)
     finally:
         sink.disconnect()
+
+
+def test_runs_open_on_a_blueprint_with_the_views_of_their_sensors(tmp_path):
+    """The default layout: 3D scene, the X-ray views and the Kinect depth images the run has,
+    tumor SI (truth and estimates), surface features and drivers."""
+    from twin.config import load_scenario
+    from twin.run import run_scenario
+    from conftest import ROOT
+    from rrd import blueprint_view_names
+
+    scenario = load_scenario(ROOT / "scenes" / "regular.toml", {"scenario.duration_s": 0.2})
+    scenario = scenario.model_copy(update={"surface": None, "kinect": None, "markers": None})
+    run_scenario(scenario, tmp_path, rerun="save")
+    names = blueprint_view_names(tmp_path / "recording.rrd")
+    assert {"Phantom", "X-ray ap", "X-ray lateral", "Tumor displacement (mm): truth and estimates",
+            "Surface features", "Breathing drivers"} <= names
+    assert not any(n.startswith("Kinect") for n in names)   # no Kinect in this run, no empty views

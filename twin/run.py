@@ -479,8 +479,13 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
     started = time.perf_counter()
     built: list[Simulation] = []
     try:
+        from twin.sensors.xray.geometry import VIEW_NAMES
+        from twin.viz import default_blueprint
+
+        blueprint = default_blueprint(xray_views=VIEW_NAMES if scenario.xray is not None else (),
+                                      kinect_units=len(scenario.kinect.poses) if scenario.kinect is not None else 0)
         with RunRecorder(run_name=scenario.scenario.name, mode=rerun, rrd_path=rrd,
-                         properties=flat_parameters(scenario)) as recorder:
+                         properties=flat_parameters(scenario), blueprint=blueprint) as recorder:
             sim = simulate(scenario, recorder, progress, on_start=built.append, keep_kinect_frames=save_obs)
             sensor_metrics = {name: sampler.metrics() for name, sampler in sim.sensors.items() if name != "kinect"}
             if sim.calibration is not None:

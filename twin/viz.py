@@ -141,23 +141,24 @@ def _positions(points_m: np.ndarray, descriptor: rr.ComponentDescriptor) -> list
     return [rr.components.Position3DBatch(points).described(descriptor)]
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """The 3D scene big on the left; drivers and tumor plots stacked on the right."""
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="Phantom", origin="world", contents="world/**"),
-            rrb.Vertical(
-                rrb.TimeSeriesView(
-                    name="Breathing drivers",
-                    origin="plots",
-                    contents=["plots/drivers/**", PHASE_PATH],
-                ),
-                rrb.TimeSeriesView(name="Tumor displacement (mm)", origin="plots/tumor"),
-            ),
-            column_shares=[2, 1],
-        ),
-        collapse_panels=False,
+def default_blueprint(xray_views: tuple[str, ...] = (), kinect_units: int = 0) -> rrb.Blueprint:
+    """What a user wants on first open: the 3D scene (phantom, cameras, X-ray sources, true
+    and estimated tumor) on the left; the X-ray views with the true and estimated centers
+    and the Kinect depth images in the middle (only the sensors the run has); on the right
+    the tumor SI, true against every estimate, the surface features and the drivers."""
+    images = [rrb.Spatial2DView(name=f"X-ray {name}", origin=f"{XRAY_PATH}/{name}/image") for name in xray_views]
+    images += [rrb.Spatial2DView(name=f"Kinect {c} depth", origin=f"{KINECT_PATH}/{c}/image",
+                                 contents=[f"{KINECT_PATH}/{c}/image/depth"]) for c in range(kinect_units)]
+    plots = rrb.Vertical(
+        rrb.TimeSeriesView(name="Tumor displacement (mm): truth and estimates", origin="plots/tumor"),
+        rrb.TimeSeriesView(name="Surface features", origin="plots/surface"),
+        rrb.TimeSeriesView(name="Breathing drivers", origin="plots", contents=["plots/drivers/**", PHASE_PATH]),
     )
+    columns = [rrb.Spatial3DView(name="Phantom", origin="world", contents="world/**")]
+    if images:
+        columns.append(rrb.Grid(*images))
+    columns.append(plots)
+    return rrb.Blueprint(rrb.Horizontal(*columns, column_shares=[2, 2, 1.5][:len(columns)]), collapse_panels=False)
 
 
 def _property_value(value: object) -> object:
@@ -192,6 +193,7 @@ class RunRecorder:
         rrd_path: Path | None = None,
         properties: Mapping[str, object] | None = None,
         connect_url: str | None = None,
+        blueprint: rrb.Blueprint | None = None,
     ) -> None:
         if mode not in ("save", "spawn", "connect", "none"):
             raise ValueError(f"mode must be 'save', 'spawn', 'connect' or 'none', got {mode!r}")
@@ -213,7 +215,7 @@ class RunRecorder:
             return
 
         rec = rr.RecordingStream(APPLICATION_ID)
-        blueprint = default_blueprint()
+        blueprint = default_blueprint() if blueprint is None else blueprint
         if mode == "save":
             rec.save(self.rrd_path, default_blueprint=blueprint)
         elif mode == "spawn":
