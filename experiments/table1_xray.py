@@ -19,11 +19,14 @@ sequence's own pixel: pitch x sad / sdd, 1.04 mm at 256, 0.52 mm at 512) and in 
 Frame 0 (training, the known initial position) and frames a method flags as lost are left out
 of the errors; the lost share of frames 1.. is the failure rate. As a check on the loss detector
 (twin.tracking.failure), `err3d_px_mean_with_lost` is the mean error over frames 1.. that have an
-estimate, flagged lost or not (rules 2-3 flag a frame and track on; rule 1 leaves NaN). Figures are pooled over the
-frames of the sequences in a row (sequences have equal length); the paper's "average" (its
-text: 2DR 1.05 px) is the mean of its per-patient means, which the per-patient table gives.
-Total displacement: the largest distance of the true center from its first position, px
-(metrics.json `xray.gt_displacement_px`), averaged over a patient's sequences.
+estimate, flagged lost or not (rules 2-4 flag a frame and track on; rule 1 leaves NaN), and the
+detector is scored against the truth: `false_alarm_rate`, the share of frames within `GOOD_PX` of
+the truth that are flagged lost, and `miss_rate`, the share of frames beyond `BAD_PX` (or without
+an estimate) that are not. Figures are pooled over the frames of the sequences in a row
+(sequences have equal length); the paper's "average" (its text: 2DR 1.05 px) is the mean of its
+per-patient means, which the per-patient table gives. Total displacement: the largest distance
+of the true center from its first position, px (metrics.json `xray.gt_displacement_px`),
+averaged over a patient's sequences.
 
 A polytope patient's three sequences have three different polytopes: the scenario seed draws
 both the polytope and the breathing irregularity (twin.phantom.sim.Phantom).
@@ -67,6 +70,10 @@ BITS = 8
 """Gray levels of the images, bits (the paper's DRRs are 8-bit)."""
 NOISE_SIGMA = 0.01
 """Added white Gaussian noise on the line-integral image (xray.noise_sigma; scenes/regular.toml's)."""
+GOOD_PX = 2.0
+"""A frame within this 3D error, px, is tracked: flagging it is a false alarm of the loss detector."""
+BAD_PX = 5.0
+"""A frame beyond this 3D error, px, is off the tumor's centre: not flagging it is a miss."""
 
 
 @dataclass(frozen=True)
@@ -155,9 +162,10 @@ def scenario_for(seq: Sequence, frames: int) -> Scenario:
     return load_scenario(REGULAR, overrides)
 
 
-def frame_errors_m(run_dir: Path, method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def frame_errors_m(run_dir: Path, method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Of a run: (errors (F,) m over the scored frames: not frame 0, not lost; errors (G,) m over
-    frames 1.. with a finite estimate, lost or not; lost (T-1,) bool)."""
+    frames 1.. with a finite estimate, lost or not; lost (T-1,) bool; errors (T-1,) m of frames
+    1.., inf where there is no estimate)."""
     est = np.load(run_dir / "estimates.npz")
     gt = load_gt(run_dir / "gt.npz")
     t_s = est["xray_t_s"]
@@ -170,7 +178,7 @@ def frame_errors_m(run_dir: Path, method: str) -> tuple[np.ndarray, np.ndarray, 
     err_m = np.linalg.norm(est[f"xray_{method}_center_m"] - gt["tumor_center_m"][at], axis=1)
     estimated = np.isfinite(err_m)
     estimated[0] = False
-    return err_m[scored], err_m[estimated], lost[1:]
+    return err_m[scored], err_m[estimated], lost[1:], np.where(np.isfinite(err_m), err_m, np.inf)[1:]
 
 
 def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
@@ -187,7 +195,7 @@ def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
     reused = ((out_dir / "status").is_file() and (out_dir / "status").read_text() == "ok\n"
               and (out_dir / "scenario.toml").read_text() == scenario_to_toml(scenario))
     result = {"sequence": seq, "rows": [], "errors_px": {}, "errors_mm": {}, "errors_all_px": {}, "lost": {},
-              "status": "ok"}
+              "frame_errors_px": {}, "status": "ok"}
     if not reused:
         try:
             run_scenario(scenario, out_dir, rerun="none")
@@ -204,7 +212,7 @@ def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
     result["run_wall_s"] = metrics["run"]["wall_s"]
     for method in METHODS:
         m = xray[method]
-        err_m, err_all_m, lost = frame_errors_m(out_dir, method)
+        err_m, err_all_m, lost, frame_err_m = frame_errors_m(out_dir, method)
         err_mm = err_m * 1e3
         if err_mm.size and m["err3d_mm_mean"] is not None and not np.isclose(err_mm.mean(), m["err3d_mm_mean"],
                                                                              rtol=1e-9, atol=1e-12):
@@ -212,6 +220,8 @@ def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
                              f"metrics.json ({m['err3d_mm_mean']} mm)")
         result["errors_mm"][method], result["errors_px"][method], result["lost"][method] = err_mm, err_mm / px_mm, lost
         result["errors_all_px"][method] = err_all_m * 1e3 / px_mm
+        result["frame_errors_px"][method] = frame_err_m * 1e3 / px_mm
+        alarms = detector_rates(lost, frame_err_m * 1e3 / px_mm)
         p = seq.patient
         result["rows"].append({
             "sequence": seq.name, "patient": p.name, "pattern": seq.pattern, "seed": seq.seed, "size_px": p.size_px,
@@ -225,11 +235,21 @@ def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
             "err2d_px_mean_view0": m["err2d_px_mean"][0] if m["err2d_px_mean"] else None,
             "err2d_px_mean_view1": m["err2d_px_mean"][1] if m["err2d_px_mean"] else None,
             "err3d_px_mean_with_lost": float(err_all_m.mean() * 1e3 / px_mm) if err_all_m.size else None,
-            "failure_rate": m["failure_rate"], "ms_per_frame": m["ms_per_frame"], "ms_train": m["ms_train"],
+            "failure_rate": m["failure_rate"], **alarms, "ms_per_frame": m["ms_per_frame"], "ms_train": m["ms_train"],
             "gt_displacement_px": xray["gt_displacement_px"], "xray_flags": ";".join(xray.get("flags", [])),
             "error": m.get("error", ""),
         })
     return result
+
+
+def detector_rates(lost: np.ndarray, err_px: np.ndarray) -> dict:
+    """The loss detector against the truth, frames 1..: lost (T-1,) bool, err_px (T-1,) 3D error
+    (inf: no estimate). false_alarm_rate: lost share of the frames within GOOD_PX; miss_rate:
+    unflagged share of the frames beyond BAD_PX (None where there are no such frames)."""
+    good, bad = err_px < GOOD_PX, err_px > BAD_PX
+    return {"frames_good": int(good.sum()), "frames_bad": int(bad.sum()),
+            "false_alarm_rate": float(lost[good].mean()) if good.any() else None,
+            "miss_rate": float((~lost[bad]).mean()) if bad.any() else None}
 
 
 def pooled(results: list[dict], method: str) -> dict:
@@ -239,6 +259,8 @@ def pooled(results: list[dict], method: str) -> dict:
     mm = np.concatenate([r["errors_mm"][method] for r in ok]) if ok else np.empty(0)
     lost = np.concatenate([r["lost"][method] for r in ok]) if ok else np.empty(0, bool)
     with_lost = np.concatenate([r["errors_all_px"][method] for r in ok]) if ok else np.empty(0)
+    frame_err = np.concatenate([r["frame_errors_px"][method] for r in ok]) if ok else np.empty(0)
+    alarms = detector_rates(lost, frame_err)
     rows = [row for r in ok for row in r["rows"] if row["method"] == method]
     timed = [row["ms_per_frame"] for row in rows if row["ms_per_frame"] is not None]
     trained = [row["ms_train"] for row in rows if row["ms_train"] is not None]
@@ -252,6 +274,9 @@ def pooled(results: list[dict], method: str) -> dict:
         "err3d_mm_median": float(np.median(mm)) if mm.size else nan,
         "err3d_mm_p95": float(np.percentile(mm, 95)) if mm.size else nan,
         "failure_rate": float(lost.mean()) if lost.size else nan,
+        "false_alarm_rate": nan if alarms["false_alarm_rate"] is None else alarms["false_alarm_rate"],
+        "miss_rate": nan if alarms["miss_rate"] is None else alarms["miss_rate"],
+        "frames_good": alarms["frames_good"], "frames_bad": alarms["frames_bad"],
         "err3d_px_mean_with_lost": float(with_lost.mean()) if with_lost.size else nan,
         "ms_per_frame": float(np.mean(timed)) if timed else nan, "ms_train": float(np.mean(trained)) if trained else nan,
         "gt_displacement_px": float(np.mean([r["rows"][0]["gt_displacement_px"] for r in ok])) if ok else nan,
@@ -282,6 +307,11 @@ def _pm(mean: float, std: float, failure_rate: float = 0.0) -> str:
     return ("—" if not np.isfinite(mean) else f"{mean:.2f} ± {std:.2f}") + lost
 
 
+def _alarm(rate: float, frames: int) -> str:
+    """A detector rate with the number of frames it is taken over, e.g. "0.004 of 1554"."""
+    return f"{_num(rate, 3)} of {frames}"
+
+
 def _num(value: float, digits: int = 2) -> str:
     return "—" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
 
@@ -301,7 +331,9 @@ def markdown(results: list[dict], frames: int, workers: int, command: str) -> st
         + ", ".join(f"{mm:.3f} mm at {s}x{s}" for s, mm in sorted(px_mm.items())) + ") and mm; "
         "frame 0 (training) and lost frames excluded; pooled over frames. \"Lost frames too\": the mean over "
         "frames 1.. with an estimate, flagged lost or not (a high failure rate with a small error there is the "
-        "loss detector's false alarms, not a lost tumor). ms per frame: mean of the "
+        f"loss detector's false alarms, not a lost tumor). False alarms: share of the frames within {GOOD_PX:g} px "
+        f"of the truth flagged lost; misses: share of the frames beyond {BAD_PX:g} px (or without an estimate) "
+        "not flagged (the truth scores the detector; the trackers never see it). ms per frame: mean of the "
         f"sequences' means, on {m['processor']} ({m['cpus']} cpus, {m['node']}), {workers} sequence(s) at a time.",
         "",
         f"git {_git_revision()}; twin {m['twin']}, python {m['python']}, mujoco {m['mujoco']}; `{command}`",
@@ -324,13 +356,16 @@ def markdown(results: list[dict], frames: int, workers: int, command: str) -> st
         title = "all sequences" if group == "all" else f"{group}x{group} sequences"
         lines += ["", f"### {title}", "",
                   "| method | error px mean ± std | error mm mean ± std | median px | p95 px | median mm | p95 mm "
-                  "| failure rate | px mean, lost frames too | ms per frame | ms train | frames scored |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| failure rate | px mean, lost frames too | false alarms | misses | ms per frame | ms train "
+                  "| frames scored |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for method, f in by_method.items():
             lines.append(f"| {method} | {_pm(f['err3d_px_mean'], f['err3d_px_std'])} | "
                          f"{_pm(f['err3d_mm_mean'], f['err3d_mm_std'])} | {_num(f['err3d_px_median'])} | "
                          f"{_num(f['err3d_px_p95'])} | {_num(f['err3d_mm_median'])} | {_num(f['err3d_mm_p95'])} | "
                          f"{_num(f['failure_rate'], 3)} | {_num(f['err3d_px_mean_with_lost'])} | "
+                         f"{_alarm(f['false_alarm_rate'], f['frames_good'])} | "
+                         f"{_alarm(f['miss_rate'], f['frames_bad'])} | "
                          f"{_num(f['ms_per_frame'], 1)} | {_num(f['ms_train'], 1)} | {f['frames_scored']} |")
         displacement_px = by_method[METHODS[0]]["gt_displacement_px"]
         lines.append(f"\nTotal displacement (mean over sequences): {_num(displacement_px)} px.")
@@ -343,7 +378,8 @@ def markdown(results: list[dict], frames: int, workers: int, command: str) -> st
 CSV_FIELDS = ("sequence", "patient", "pattern", "seed", "size_px", "lobe", "radius_mm", "shape", "contrast",
               "tumor_si_mm", "method", "status", "frames", "frames_scored", "px_at_isocenter_mm", "err3d_px_mean",
               "err3d_px_std", "err3d_px_median", "err3d_px_p95", "err3d_mm_mean", "err3d_mm_p95",
-              "err2d_px_mean_view0", "err2d_px_mean_view1", "err3d_px_mean_with_lost", "failure_rate", "ms_per_frame", "ms_train",
+              "err2d_px_mean_view0", "err2d_px_mean_view1", "err3d_px_mean_with_lost", "failure_rate",
+              "frames_good", "false_alarm_rate", "frames_bad", "miss_rate", "ms_per_frame", "ms_train",
               "gt_displacement_px", "xray_flags", "error", "wall_s")
 
 

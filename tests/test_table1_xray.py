@@ -48,6 +48,7 @@ def test_every_sequence_and_method_has_a_row(table):
     per_method = md.split("## Per method")[1]
     for method in table1.METHODS:
         assert per_method.count(f"\n| {method} | ") == 1, method
+    assert "| false alarms | misses |" in per_method
     assert "\n| p01 | 256 | " in md.split("## Per method")[0]  # the paper's per-patient row
     assert "1.042 mm at 256x256" in md  # the pixel size at the isocenter is stated
 
@@ -68,6 +69,9 @@ def test_regression_trackers_are_finite_and_within_the_bound(table):
         assert all(np.isfinite(f[k]) for k in ("err3d_px_mean", "err3d_px_std", "err3d_px_median", "err3d_px_p95",
                                                "err3d_mm_mean", "ms_per_frame", "ms_train")), (method, f)
         assert f["err3d_px_mean"] < BOUND_PX, (method, f)
+        # The loss detector flags at most one of the frames tracked within 2 px (it flagged 30-36 %
+        # of them on the short table before issue 6; twin/tracking/failure.py).
+        assert f["frames_good"] > 0 and f["false_alarm_rate"] * f["frames_good"] <= 1.0, (method, f)
         assert f["err3d_mm_mean"] == pytest.approx(f["err3d_px_mean"] * 1.0416667, rel=1e-6)
 
 

@@ -143,9 +143,10 @@ def test_window_off_the_detector_ends_the_track():
 
 
 def test_a_jump_beyond_the_hypotheses_is_a_loss():
-    """Rule 2 of failure.py: the tumor jumps 20 mm (19 px at 256), five times the
-    hypotheses' translation range; the window stays behind on other anatomy, whose NCC
-    with the tumor's frame-0 patch is low. Frames before the jump are not lost."""
+    """Rule 3 of failure.py: the tumor jumps 20 mm (19 px at 256), five times the
+    hypotheses' translation range; the window stays behind on anatomy without the tumor,
+    whose features are farther from every training hypothesis than frame-0 windows
+    displaced to twice that range (novelty > 1). Frames before the jump are not lost."""
     rng = np.random.default_rng(6)
     pair = syn.pinhole_pair(256)
     scene = syn.make_scene(rng, background_gray=10.0, n_background=300)

@@ -20,10 +20,14 @@
   paper is a multiple-template NCC tracker; this is its single-template core.
 - The paper's l1 particle filter (Pl1, Mei & Ling [15]) is out of scope: not implemented.
 
-All baselines use the loss rules 1-2 of failure.py (window off the detector; NCC of the
-patch at the estimate with the tumor's frame-0 layer below `min_ncc`). They are trained on
-the whole frame as published: on the twin their windows, too, are mostly ribs that move
-~0.65 as far as the tumor (layers.py), which OF and the template follow.
+Loss rules (failure.py): all baselines stop when a window leaves the detector (rule 1) and
+flag a jump of the 3D estimate (rule 4); OF and the template, one 2D estimate per view,
+flag views whose rays miss each other (rule 2); PHOG flags a best particle farther from the
+frame-0 HOG template than a window one random-walk step off (its likelihood scale sigma),
+the template tracker an NCC peak below that of a frame-0 window one tumor step off
+(failure.TemplateProbe) (rule 3). They are trained on the whole frame as published: on the
+twin their windows, too, are mostly ribs that move ~0.65 as far as the tumor (layers.py),
+which OF and the template follow, in both views alike, so that none of the rules sees it.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import cv2
 import numpy as np
 
 from twin.tracking.backproject import XrayPair, triangulate
-from twin.tracking.failure import LossParams, TemplateCheck, inside_detector
+from twin.tracking.failure import LossParams, TemplateProbe, inside_detector, jumped, ray_gap_px
 from twin.tracking.regression import WindowFeatures, projected_window
 from twin.tracking.sequence import Estimate, InitialTumor
 from twin.tracking.warp import sample_windows
@@ -109,17 +113,24 @@ class _BackProjected2D:
     def _start(self, images: np.ndarray, init: InitialTumor) -> None:
         self.center = self.pair.project(init.center_m)
         self.size = init.box_size_px()
-        self.check = TemplateCheck(images, self.center, init.box_px, self.loss)
+        self.previous_m = init.center_m
+        self.gap_px = 0.0
         self.over = False
 
-    def _finish(self, images: np.ndarray, centers: np.ndarray) -> Estimate:
+    def _finish(self, centers: np.ndarray, own_lost: bool = False) -> Estimate:
+        """The estimate from the views' centres (2, 2) px: rule 1 (over), else rules 2 and 4
+        and the tracker's own rule 3 (`own_lost`)."""
         corners = np.stack([centers[k] + 0.5 * self.size[k] * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
                             for k in range(2)])
         if not inside_detector(corners, self.pair.image_shape):
             self.over = True
             return Estimate(*_NAN_ESTIMATE, True)
         self.center = centers
-        return Estimate(triangulate(self.pair, centers), centers.copy(), self.check.lost(images, centers))
+        center_m = triangulate(self.pair, centers)
+        self.gap_px = ray_gap_px(self.pair, centers, center_m)
+        lost = own_lost or self.gap_px > self.loss.max_ray_gap_px or jumped(self.previous_m, center_m, self.loss)
+        self.previous_m = center_m
+        return Estimate(center_m, centers.copy(), lost)
 
 
 class OpticalFlowTracker(_BackProjected2D):
@@ -154,7 +165,7 @@ class OpticalFlowTracker(_BackProjected2D):
             du = sample_windows(np.ascontiguousarray(flow[..., 0]), window, grid).mean()
             dv = sample_windows(np.ascontiguousarray(flow[..., 1]), window, grid).mean()
             centers[k] += (du, dv)
-        return self._finish(images, centers)
+        return self._finish(centers)
 
 
 class TemplateTracker(_BackProjected2D):
@@ -172,6 +183,9 @@ class TemplateTracker(_BackProjected2D):
         self.patch_px = np.maximum(np.round(self.size).astype(int), 3)  # (2, 2) template (w, h) in whole pixels
         self.search_px = np.ceil(self.params.search_mm * 1e-3 / self.pair.pixel_size_m(init.center_m)).astype(int)
         self.templates = [self._sample(images[k], self.center[k], self.patch_px[k]) for k in range(2)]
+        step_px = self.loss.template_probe_mm * 1e-3 / self.pair.pixel_size_m(init.center_m)
+        self.probe = TemplateProbe(self.templates, self._sample, images, self.center, self.patch_px, step_px)
+        self.peaks = np.ones(2)
 
     @staticmethod
     def _sample(image: np.ndarray, center: np.ndarray, size_px: np.ndarray) -> np.ndarray:
@@ -188,9 +202,10 @@ class TemplateTracker(_BackProjected2D):
             region = self._sample(images[k], self.center[k], self.patch_px[k] + 2 * r)
             score = cv2.matchTemplate(region, self.templates[k], cv2.TM_CCOEFF_NORMED)
             i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+            self.peaks[k] = float(score[i, j])
             centers[k] += (j - r + _parabola(score[i, max(j - 1, 0):j + 2], j),
                            i - r + _parabola(score[max(i - 1, 0):i + 2, j], i))
-        return self._finish(images, centers)
+        return self._finish(centers, self.probe.lost(self.peaks))
 
 
 def _parabola(values: np.ndarray, index: int) -> float:
@@ -232,7 +247,8 @@ class HogParticleFilter:
         step = self.params.step_mm * 1e-3
         probe = self.features(images, self._frames(c + rng.normal(0.0, step, (200, 3))))
         self.sigma = float(np.median(np.linalg.norm(probe - self.template, axis=1)))
-        self.check = TemplateCheck(images, self.pair.project(c), init.box_px, self.loss)
+        self.distance = 0.0
+        self.previous_m = c
         self.particles = np.broadcast_to(c, (self.params.n_particles, 3)).copy()
         self.over = False
 
@@ -248,6 +264,7 @@ class HogParticleFilter:
         w /= w.sum()
         best = int(np.argmax(w))
         center = self.particles[best].copy()
+        self.distance = float(np.sqrt(d2[best])) / self.sigma  # loss rule 3: 1 = one random-walk step off
         # Systematic resampling.
         positions = (self.rng.random() + np.arange(n)) / n
         self.particles = self.particles[np.minimum(np.searchsorted(np.cumsum(w), positions), n - 1)]
@@ -255,4 +272,6 @@ class HogParticleFilter:
             self.over = True
             return Estimate(*_NAN_ESTIMATE, True)
         uv = self.pair.project(center)
-        return Estimate(center, uv, self.check.lost(images, uv))
+        lost = self.distance > self.loss.phog_max_distance or jumped(self.previous_m, center, self.loss)
+        self.previous_m = center
+        return Estimate(center, uv, lost)

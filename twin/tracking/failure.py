@@ -1,106 +1,120 @@
 """Loss detection: when a tracker's estimate is reported as a failure, not as a number.
 
 The paper reports no failure criterion (its Table 1 only notes that other trackers "may
-lose track of the tumor"); DESIGN.md asks that a lost tumor be reported as a failure.
-The rules, the same for every method:
+lose track of the tumor"); DESIGN.md asks that a lost tumor be reported as a failure, and
+issue 6 that "a frame whose estimate leaves the detector or whose feature residual
+explodes is reported as a loss". "Lost" here means what a tracker can see for itself: its
+images, its own model and the geometry, never the ground truth. The rules:
 
-1. The window leaves the detector: any corner of a view's tracking window outside
+1. Off the detector (every method): a corner of a view's tracking window outside
    [0, W] x [0, H]. Features there are border replicas, so the track is over: this and
    every later frame are lost, their estimates NaN.
-2. The tumor is not where the estimate is: in either view, the normalized
-   cross-correlation between the tumor's frame-0 LAYER (layers.fit_tumor_layer in its
-   initial box) and the same-sized patch of the frame centred at the current estimate,
-   both low-passed at a tenth of the box, is below `min_ncc`. The frame is lost; the
-   tracker goes on (it may come back).
-3. For the regression trackers, the feature residual explodes: the motion the model
-   still reads in the window it has just moved to, relative to its error on held-out
-   training hypotheses (`regression.LieRegression.residual_ratio`), exceeds
-   `residual_ratio`. Lost frame, tracking goes on.
+2. The two views disagree (2DR, OF, template: one 2D estimate per view): the rays back-
+   projected from the two views' estimates pass more than `max_ray_gap_px` detector pixels
+   apart at the tumor (`ray_gap_px`). Rays through the projections of one point meet; a
+   gap of g px means that at least one view is g/2 px off any consistent position. 5 px
+   is one HOG cell (section 2.1), the regression's feature resolution: two views each
+   within half a cell of the tumor are less than a cell apart.
+3. The features explode (2DR per view, 3DR): `FeatureNovelty` of the features in the
+   window the model has just moved to is above `max_novelty` = 1, i.e. they are farther
+   from every training hypothesis than the frame-0 windows displaced to twice the
+   hypotheses' range (beyond what the model can pull back) are. PHOG and the template
+   tracker have their own version, with the same meaning (their model's match is worse
+   than a frame-0 window displaced off the tumor): PHOG's best particle is farther from
+   the frame-0 HOG template than the median window one random-walk step off
+   (baselines.HogParticleFilter); the template's NCC peak is below the NCC of the frame-0
+   patch with itself displaced by `template_probe_mm` (`TemplateProbe`).
+4. A jump (every method): the 3D estimate moves more than `max_jump_mm` along a world
+   axis between two frames, twice the largest tumor step the trackers are built for
+   (RegressionParams.max_step_mm 4 mm at 5 Hz); the fastest true step on the twin's short
+   Table 1 sequences is 6.0 mm (p04, irregular_b, 16 mm SI).
 
-Rule 2 is the method-independent judge (a lost window shows other anatomy). It used the
-frame-0 patch itself as template; on the twin that patch is mostly ribs, which move 0.6-0.8
-as far as the tumor, so its NCC measured how well the RIBS were aligned: on the regular
-512 px run a window exactly on the tumor read 0.31 at inhale in the AP view while windows
-half a box off read up to 0.65, and a correct track was flagged lost on 6-25 % of the
-frames. Against the tumor layer a window on the tumor reads >= 0.27 (AP) and >= 0.57
-(lateral) on that run, >= 0.44 / 0.37 on the irregular one, while half a box off reads
-<= 0.19 / 0.38 and <= 0.27 / 0.42, and 0.83 box off (tests/test_tracking_regression.py,
-the jump) 0.12-0.16. min_ncc 0.2 flags no frame of a correct track at 512 px; the regular
-run at 256 px reads down to 0.16 on the tumor in the AP view at inhale, so 1-5 % of its
-correctly tracked frames are flagged (0.1 would clear them and miss the jump). It only
-catches gross losses: a uniform tumor's layer is a smooth blob, half a box off still
-overlaps it, and on synthetic anatomy made of tumor-sized blobs (synthetic.py) windows a
-box off read up to 0.86. Rule 3 is
-the model's own "feature residual"; it fires only when the window shows something far
-from what the model was trained on: on the synthetic scenes its median is 1-2 while
-tracking, and windows put one or two boxes off the tumor read 2-15 on textured anatomy
-but stay at 1-3 on faint anatomy, hence the high threshold and rule 2 beside it.
+Rules 2-4 flag the frame and the tracker goes on (it may come back).
+
+Why these and not the frame-0 appearance. The previous rule compared each frame with
+the tumor's first-frame appearance (NCC with its frame-0 layer below 0.2): over moving
+anatomy a faint or small tumor's patch changes more with the ribs than with a loss, and on
+the short Table 1 (experiments/table1_xray.py --frames 60; 30 sequences, 59 tracked frames
+each) it flagged 30 % (2DR) and 36 % (3DR) of the frames tracked within 2 px, all of p03's
+(2DR/3DR within 0.5-0.7 px). Measured on those sequences, per candidate signal, frames
+within 2 px of the truth ("good") against frames beyond 5 px ("bad"), 3D error at the
+isocenter (the truth only scores the signals; no threshold below was fitted to it):
+
+    2DR ray gap, px:        good p99 3.6, max 7.8 (one frame, p10); bad median 9.9.
+                            Above 5 px: 0.3 % of the good frames, 81 % of the bad ones.
+    OF / template ray gap:  good max 1.7 / 1.5; bad frames above 5 px 0 % / 8 %: both
+                            follow the ribs, which move 0.6-0.8 as far as the tumor, in both
+                            views alike, so the views agree while they lag.
+    2DR / 3DR novelty:      good median 0.18 / 0.06, p99 0.73 / 0.60, max 1.13 / 0.99 (0.3 % /
+                            0 % above 1); bad median 0.74 / 0.67, 19 % / 12 % above 1. The
+                            smooth lag at inhale (p06, p08, p09 at 512 px) raises it, but no
+                            more than well-tracked inhale frames of faint tumors (p03) do. With
+                            the state pushed 12 mm off at frame 20 where the tracker did not
+                            come back (p02, p03) it read 0.5-2.1, median 0.8-2.1 (measured with
+                            64 probes at +-2x the bounds per axis, the same scale as these).
+    old residual ratio      good max 6.9 / 3.8; bad median 0.9-1.8 / 2.2; pushed off 0.5-1.5:
+      (regression.py)       the model reads little motion in anatomy it never saw, so it is
+                            the re-training trigger only, not a loss rule.
+    nearest-neighbour vs    distance to the training mean, PCA residuals (12 or 40 components)
+      other distances       and robust z-scores against the held-out spread (MAD) separate no
+                            better; the z-scores of good frames reach 9-17 at inhale: the held-
+                            out hypotheses share frame 0's noise and anatomy, so their spread
+                            is no scale for a later frame. The probes give the scale instead.
+    PHOG template distance: good max 0.86; 19 % of the bad frames above 1.
+    template NCC peak:      good min 0.92; the displaced probes read 0.54-0.88.
+    3D step, mm:            good max 4.4 (2DR, 3DR), 5.5 (PHOG); 14 PHOG bad frames above 8.
+
+With these rules the short table's false alarms (flagged frames within 2 px, share of
+the frames within 2 px) and misses (unflagged frames beyond 5 px, share of those) are,
+before -> after: 2DR 0.300 -> 0.006 and 0.04 -> 0.19 (of 53 frames); 3DR 0.362 -> 0 and
+0.02 -> 0.88 (of 41); OF 0.32 -> 0 and 0.17 -> 1.0; PHOG 0.28 -> 0 and 0.48 -> 0.79; template
+0.31 -> 0 and 0.77 -> 0.92 (table1.md). On the 900-frame p06 regular run: 2DR 0.44 -> 0.14
+and 0.10 -> 0.08 (of 595 frames beyond 5 px); PHOG, which drifts to 92 px mean and 205 px,
+0.58 -> 0 and 0.07 -> 0.34 (it jumps); 3DR 0.74 -> 0 and 0 -> 1.0 (of 103; up to 12.6 px).
+
+So a tracker that lags the tumor smoothly (the regression trackers at inhale on p06/p08,
+3DR's AP view drifting along x on p08, OF and the template following the ribs) sees
+nothing wrong in its own evidence: those frames count as errors, not losses
+(table1.md's "px mean, lost frames too" and "misses" show them). What is flagged is a
+tracker whose views disagree, whose window shows what it was never trained on, or that
+jumps.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from twin.tracking.layers import fit_tumor_layer
-from twin.tracking.warp import sample_windows
+from twin.tracking.backproject import XrayPair
 
 
 @dataclass(frozen=True, kw_only=True)
 class LossParams:
-    """Failure detection (rules 2 and 3 of failure.py; rule 1 is always on)."""
+    """Failure detection (rules 2-4 of failure.py; rule 1 is always on)."""
 
-    min_ncc: float = 0.2
-    """A frame is lost when the NCC of a view's patch with the tumor's frame-0 layer falls below
-    this (rule 2; the measured values on and off the tumor are in the module docstring)."""
-    residual_ratio: float = 10.0
-    """Regression trackers: a frame is lost when the residual ratio exceeds this."""
+    max_ray_gap_px: float = 5.0
+    """Rule 2: the largest distance, detector px at the tumor, between the rays back-projected
+    from the two views' estimates (one HOG cell, section 2.1)."""
+    max_novelty: float = 1.0
+    """Rule 3: the largest `FeatureNovelty` score (1: as far from the training features as
+    frame-0 windows displaced to `probe_range` times the hypotheses' range)."""
+    probe_range: float = 2.0
+    """Rule 3: displacement of the novelty probes, in units of the hypotheses' half-widths."""
+    phog_max_distance: float = 1.0
+    """Rule 3, PHOG: the largest HOG distance of the best particle to the frame-0 template, in
+    units of the median distance of frame-0 windows one random-walk step off (its sigma)."""
+    template_probe_mm: float = 4.0
+    """Rule 3, template tracker: displacement, mm at the tumor, of the frame-0 probes whose NCC
+    with the template is the loss threshold (one largest tumor step, RegressionParams.max_step_mm)."""
+    max_jump_mm: float = 8.0
+    """Rule 4: the largest move of the 3D estimate between two frames along a world axis, mm."""
 
-
-def _patch_frames(center_px: np.ndarray, size_px: np.ndarray) -> np.ndarray:
-    M = np.eye(3)
-    M[0, 0], M[1, 1] = size_px
-    M[:2, 2] = center_px
-    return M[None]
-
-
-class TemplateCheck:
-    """Rule 2: NCC of each view's patch at the estimate with the tumor's frame-0 layer."""
-
-    def __init__(self, images: np.ndarray, centers_px: np.ndarray, boxes_px: np.ndarray, params: LossParams,
-                 tumor: np.ndarray | None = None):
-        """images (2, H, W) of frame 0; centers_px (2, 2) the tumor's centre in each view;
-        boxes_px (2, 4) its bounding boxes (u0, v0, u1, v1); tumor (2, H, W) its layer
-        (layers.fit_tumor_layer of each view), fitted here when not given."""
-        self.params = params
-        boxes = np.asarray(boxes_px, float)
-        self.sizes = np.stack([boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]], axis=1)
-        # Patches are low-passed (Gaussian sigma = 1/10 of the box) so that the NCC measures
-        # where the tumor is, not whether its fine texture is aligned to a pixel or two.
-        self.sigma = np.maximum(1.0, 0.1 * self.sizes.mean(axis=1))
-        self.margin = np.ceil(3 * self.sigma).astype(int)
-        self.shapes = [(max(3, round(float(s[1]))), max(3, round(float(s[0])))) for s in self.sizes]
-        if tumor is None:
-            tumor = np.stack([fit_tumor_layer(images[k], boxes[k]) for k in range(2)])
-        self.templates = [self._normalized(tumor[k], centers_px[k], k) for k in range(2)]
-
-    def _normalized(self, image: np.ndarray, center: np.ndarray, k: int) -> np.ndarray:
-        (h, w), r = self.shapes[k], int(self.margin[k])
-        size = np.array([w + 2 * r, h + 2 * r], float)
-        patch = sample_windows(image, _patch_frames(center, size), (h + 2 * r, w + 2 * r))[0]
-        patch = cv2.GaussianBlur(patch, (0, 0), float(self.sigma[k]))[r:r + h, r:r + w].astype(np.float64)
-        patch -= patch.mean()
-        return patch / max(float(np.linalg.norm(patch)), 1e-9)
-
-    def ncc(self, images: np.ndarray, centers_px: np.ndarray) -> np.ndarray:
-        """(2,) NCC per view of the patches centred at centers_px (2, 2) with the frame-0 tumor layer."""
-        return np.array([float(np.sum(self._normalized(images[k], centers_px[k], k) * self.templates[k]))
-                         for k in range(2)])
-
-    def lost(self, images: np.ndarray, centers_px: np.ndarray) -> bool:
-        return bool(np.any(self.ncc(images, centers_px) < self.params.min_ncc))
+    def __post_init__(self) -> None:
+        if min(self.max_ray_gap_px, self.max_novelty, self.probe_range, self.phog_max_distance,
+               self.template_probe_mm, self.max_jump_mm) <= 0:
+            raise ValueError("loss thresholds must be > 0")
 
 
 def inside_detector(corners_px: np.ndarray, image_shape: tuple[int, int]) -> bool:
@@ -109,3 +123,81 @@ def inside_detector(corners_px: np.ndarray, image_shape: tuple[int, int]) -> boo
     H, W = image_shape
     return bool(np.all(np.isfinite(c))
                 and np.all((c[..., 0] >= 0) & (c[..., 0] <= W) & (c[..., 1] >= 0) & (c[..., 1] <= H)))
+
+
+def ray_gap_px(pair: XrayPair, uv_px: np.ndarray, point_m: np.ndarray) -> float:
+    """Rule 2: distance between the rays from the two sources through uv_px (2, 2) px, in
+    detector pixels at point_m (3,) (the back-projected estimate; `XrayPair.pixel_size_m`)."""
+    d = pair.directions(uv_px)
+    normal = np.cross(d[0], d[1])
+    gap_m = abs(float(np.dot(pair.source_m[0] - pair.source_m[1], normal))) / max(float(np.linalg.norm(normal)), 1e-12)
+    return gap_m / float(np.mean(pair.pixel_size_m(point_m)))
+
+
+def jumped(previous_m: np.ndarray, current_m: np.ndarray, params: LossParams) -> bool:
+    """Rule 4: the 3D estimate moved more than max_jump_mm along a world axis (m inputs, (3,))."""
+    return bool(np.max(np.abs(np.asarray(current_m) - np.asarray(previous_m))) * 1e3 > params.max_jump_mm)
+
+
+def probe_offsets(bounds: np.ndarray, scale: float) -> np.ndarray:
+    """(3^k - 1, d) algebra offsets of the novelty probes: scale x the bounds (d,) at every
+    face, edge and corner of the box spanned by the k coordinates with a nonzero bound (8
+    probes for a 2D translation, 26 for a 3D one)."""
+    b = np.asarray(bounds, float)
+    active = np.flatnonzero(b > 0)
+    signs = np.array([s for s in itertools.product((-1.0, 0.0, 1.0), repeat=len(active)) if any(s)])
+    out = np.zeros((len(signs), len(b)))
+    out[:, active] = scale * signs * b[active]
+    return out
+
+
+class FeatureNovelty:
+    """Rule 3: how far features are from the ones a regression model was trained on.
+
+    d(h) is the Euclidean distance of h to its nearest training feature vector. The score
+    is (d(h) - d_ref) / (d_probe - d_ref): d_ref the median d of held-out training
+    hypotheses (a window the model knows: 0), d_probe the median d of frame-0 windows
+    displaced beyond the hypotheses' range (`probe_offsets`; a window the model cannot pull
+    back: 1). Robust (medians) and set by the training frame alone."""
+
+    def __init__(self, train: np.ndarray, held_out: np.ndarray, probes: np.ndarray):
+        """train (n, m), held_out (k, m) and probes (p, m) feature vectors."""
+        self.train = np.ascontiguousarray(train, np.float32)
+        self.sq = np.sum(self.train.astype(np.float64) ** 2, axis=1)
+        self.ref = float(np.median(self.distance(held_out)))
+        self.probe = float(np.median(self.distance(probes)))
+        self.scale = max(self.probe - self.ref, 1e-9)
+
+    def distance(self, h: np.ndarray) -> np.ndarray:
+        """(N,) distance of each of h (N, m) (or one (m,)) to its nearest training vector."""
+        h = np.atleast_2d(h)
+        d2 = np.sum(h.astype(np.float64) ** 2, axis=1)[:, None] - 2.0 * (h.astype(np.float32) @ self.train.T) + self.sq
+        return np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+
+    def score(self, h: np.ndarray) -> float:
+        """Novelty of features h (m,): about 0 on the tumor, >= 1 as far as a lost window."""
+        return (float(self.distance(h)[0]) - self.ref) / self.scale
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    return float(np.sum(a * b) / max(float(np.sqrt(np.sum(a * a) * np.sum(b * b))), 1e-12))
+
+
+class TemplateProbe:
+    """Rule 3 for the template tracker: per view, the median NCC of the frame-0 template with
+    the frame-0 patches displaced by template_probe_mm to the 8 neighbours (u, v in {-1, 0, 1});
+    a tracked peak below it matches no better than a window one tumor step off."""
+
+    def __init__(self, templates: list[np.ndarray], sample, image: np.ndarray, centers_px: np.ndarray,
+                 patch_px: np.ndarray, step_px: np.ndarray):
+        """templates: per view (h, w); sample(image (H, W), center (2,), size (2,)) -> (h, w) patch;
+        image (2, H, W) frame 0; centers_px (2, 2); patch_px (2, 2) (w, h); step_px (2,) per view."""
+        offsets = probe_offsets(np.ones(2), 1.0)
+        self.floor = np.array([np.median([_ncc(sample(image[k], centers_px[k] + o * step_px[k], patch_px[k]),
+                                               templates[k]) for o in offsets]) for k in range(2)])
+
+    def lost(self, peaks: np.ndarray) -> bool:
+        """peaks (2,): the tracked NCC peak of each view."""
+        return bool(np.any(np.asarray(peaks) < self.floor))

@@ -129,7 +129,7 @@ import scipy.linalg
 
 from twin.tracking import lie
 from twin.tracking.backproject import XrayPair, triangulate
-from twin.tracking.failure import LossParams, TemplateCheck, inside_detector
+from twin.tracking.failure import FeatureNovelty, LossParams, inside_detector, jumped, probe_offsets, ray_gap_px
 from twin.tracking.hog import HogNorm, hog
 from twin.tracking.layers import split_layers
 from twin.tracking.sequence import Estimate, InitialTumor
@@ -348,7 +348,7 @@ class LieRegression:
         and the anatomy layer in M0 exp(-z_i), z_i an independent draw within
         anatomy_bounds (layers.py); the label is still log dM_i."""
         n, d = self.params.n_hypotheses, lie.n_params(self.k)
-        n_check = max(32, n // 10)  # held-out hypotheses: the loss monitor's reference residual
+        n_check = max(32, n // 10)  # held-out hypotheses: references of residual_ratio and the novelty
         y = rng.uniform(-1.0, 1.0, (n + n_check, d)) * self.bounds
         frames = M0 @ lie.exp(lie.hat(-y, self.k))
         if layers is not None and self.anatomy_bounds is not None and np.any(self.anatomy_bounds > 0):
@@ -359,13 +359,22 @@ class LieRegression:
         self.omega, self.bias = ridge_fit(X[:n], y[:n], self.params.ridge, self.params.intercept)
         held_out = (X[n:] @ self.omega + self.bias - y[n:])[:, self.active] / self.bounds[self.active]
         self.check_rms = max(float(np.sqrt(np.mean(held_out**2))), 1e-9)
+        # Loss rule 3 (failure.py): frame-0 windows displaced beyond the hypotheses' range.
+        translation = np.zeros(d)
+        translation[-self.k:] = self.bounds[-self.k:]
+        probes = M0 @ lie.exp(lie.hat(-probe_offsets(translation, self.loss.probe_range), self.k))
+        probe_features = self.features(images, probes)
+        with _one_blas_thread():
+            self.novelty = FeatureNovelty(X[:n], X[n:], probe_features)
 
     def residual_ratio(self, h: np.ndarray) -> float:
         """The model's reading of features h (m,) taken in the window it has just moved to:
         the log-motion it would still apply, per coordinate in units of the hypotheses'
         half-width, RMS, over the same RMS of its errors on the held-out training
-        hypotheses. About 1-2 while it tracks; several once the window shows something the
-        model was not trained on (failure.py, rule 3)."""
+        hypotheses. About 0.5 while it tracks (median on the short Table 1), up to 4-7 at
+        well-tracked inhale frames, but only 0.5-1.5 on windows pushed off the tumor (the
+        model reads little motion in anatomy it never saw): the re-training trigger
+        (`retrain_ratio`), not a loss rule (failure.py)."""
         z = self.predict(h)[self.active] / self.bounds[self.active]
         return float(np.sqrt(np.mean(z**2))) / self.check_rms
 
@@ -375,7 +384,7 @@ class LieRegression:
 
     def step(self, images: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eq. 3: M_t = M_{t-1} exp(h_t^T Omega), `iterations` times. Returns M_t and the
-        features at M_t (for the loss monitor)."""
+        features at M_t (for the loss rules and re-training)."""
         for _ in range(self.params.iterations):
             h = self.features(images, M[None])[0]
             M = M @ lie.exp(lie.hat(self.predict(h), self.k))
@@ -430,8 +439,13 @@ class _RegressionTracker:
         self.loss = loss or LossParams()
         self.scales = np.ones(2)
         self.residual = np.zeros(2)
+        self.novelty = np.zeros(2)
+        """(2,) FeatureNovelty score of the last frame, per view (3DR: the joint model's, twice)."""
+        self.gap_px = 0.0
+        """Ray gap of the last frame, px (2DR; failure.py rule 2)."""
         self.ms_window = 0.0
         self.over = False
+        self.previous_m = np.zeros(3)
 
     def _choose_window(self, images: np.ndarray, init: InitialTumor, dims: int) -> None:
         """Section 2.4 window scale per view (timed apart: ms_window)."""
@@ -463,7 +477,7 @@ class Regression2DR(_RegressionTracker):
         box = init.box_size_px()
         self.models, self.M, self.over, self.rng, self.box, self.uv0 = [], [], False, rng, init.box_px, uv
         layers = _layers(images, init.box_px, None, p)
-        self.check = TemplateCheck(images, uv, init.box_px, self.loss, None if layers is None else layers[0])
+        self.previous_m = init.center_m
         for k in range(2):
             size = self.scales[k] * box[k]
             grid = grid_shape(size, 1, p.n_hypotheses, p.cell_px, p.orientations, p.intercept)
@@ -490,6 +504,8 @@ class Regression2DR(_RegressionTracker):
                 self.over = True
                 return _OVER
             self.residual[k] = model.residual_ratio(h)
+            with _one_blas_thread():  # a BLAS-threaded GEMV costs more than it saves here (see _one_blas_thread)
+                self.novelty[k] = model.novelty.score(h)
             updated.append(M)
         self.M = updated
         uv = np.stack([M[:2, 2] for M in self.M])
@@ -499,8 +515,12 @@ class Regression2DR(_RegressionTracker):
                 if self.residual[k] > self.params.retrain_ratio:
                     model.train(images, self.M[k], self.rng, layers)
                     model.retrained += 1
-        lost = bool(np.any(self.residual > self.loss.residual_ratio)) or self.check.lost(images, uv)
-        return Estimate(triangulate(self.pair, uv), uv, lost)
+        center = triangulate(self.pair, uv)
+        self.gap_px = ray_gap_px(self.pair, uv, center)
+        lost = (bool(np.any(self.novelty > self.loss.max_novelty)) or self.gap_px > self.loss.max_ray_gap_px
+                or jumped(self.previous_m, center, self.loss))
+        self.previous_m = center
+        return Estimate(center, uv, lost)
 
 
 class Regression3DR(_RegressionTracker):
@@ -536,7 +556,7 @@ class Regression3DR(_RegressionTracker):
         anatomy_bounds = np.r_[np.zeros(9), np.asarray(p.anatomy_shift_mm) * 1e-3 / side_m]
         self.box, self.uv0 = init.box_px, self.pair.project(c)
         layers = _layers(images, self.box, None, p)
-        self.check = TemplateCheck(images, self.uv0, init.box_px, self.loss, None if layers is None else layers[0])
+        self.previous_m = c
         self.model = LieRegression(3, feats, p, bounds, self.loss, anatomy_bounds)
         self.model.train(images, M0, rng, layers)
         self.M, self.over, self.rng = M0, False, rng
@@ -552,10 +572,13 @@ class Regression3DR(_RegressionTracker):
             return _OVER
         self.M = M
         self.residual[:] = model.residual_ratio(h)
+        with _one_blas_thread():
+            self.novelty[:] = model.novelty.score(h)
         center = M[:3, 3].copy()
         uv = self.pair.project(center)
         if self.params.retrain_ratio is not None and self.residual[0] > self.params.retrain_ratio:
             model.train(images, M, self.rng, _layers(images, self.box, uv - self.uv0, self.params))
             model.retrained += 1
-        lost = bool(self.residual[0] > self.loss.residual_ratio) or self.check.lost(images, uv)
+        lost = bool(self.novelty[0] > self.loss.max_novelty) or jumped(self.previous_m, center, self.loss)
+        self.previous_m = center
         return Estimate(center, uv, lost)
