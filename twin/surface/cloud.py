@@ -142,8 +142,15 @@ def back_project(depth_m: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray)
     """Eq. 1-2 composed: valid depth pixels to world points. Returns (N, 3) m and (N, 2) (v, u)."""
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u].astype(np.float64)
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3], np.stack([v, u], axis=1)
+    x = (u - K[0, 2]) * (z / K[0, 0])
+    y = (v - K[1, 2]) * (z / K[1, 1])
+    R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
+    # three fused multiply-adds per axis: a (N, 3) @ (3, 3) product went through BLAS
+    # threads and took 20x longer on the busy 2-core machine
+    world = np.empty((len(z), 3))
+    for a in range(3):
+        world[:, a] = R[a, 0] * x + R[a, 1] * y + R[a, 2] * z + t[a]
+    return world, np.stack([v, u], axis=1)
 
 
 # --- stage 2: denoising ----------------------------------------------------------------------

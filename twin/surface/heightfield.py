@@ -13,7 +13,6 @@ measure its IoU against the faithful voxels on the same frames.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,12 +44,14 @@ def _spikes(height: np.ndarray, spike_m: float) -> np.ndarray:
     median to speak of: it is a spike when it stands above the skin's 99th percentile."""
     padded = np.pad(height, 1, constant_values=np.nan)
     nx, ny = height.shape
-    stack = np.stack([padded[i:i + nx, j:j + ny] for i in range(3) for j in range(3) if (i, j) != (1, 1)])
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods
-        median = np.nanmedian(stack, axis=0)
-        supported = np.isfinite(stack).sum(axis=0) >= 3
-        return np.where(supported, height > median + spike_m, height > np.nanpercentile(height, 99) + spike_m)
+    stack = np.sort(np.stack([padded[i:i + nx, j:j + ny] for i in range(3) for j in range(3) if (i, j) != (1, 1)]),
+                    axis=0)                                          # NaN sort last
+    count = np.isfinite(stack).sum(axis=0)
+    median = np.take_along_axis(stack, np.maximum(count - 1, 0)[None] // 2, axis=0)[0]   # lower median
+    seen = np.isfinite(height)
+    rim_limit = np.percentile(height[seen], 99) + spike_m if seen.any() else np.inf
+    with np.errstate(invalid="ignore"):
+        return np.where(count >= 3, height > median + spike_m, height > rim_limit)
 
 
 def _plane_height(m: dict[str, np.ndarray], min_points: int) -> np.ndarray:
