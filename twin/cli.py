@@ -1,4 +1,4 @@
-"""The `twin` command: a thin layer over the library (run, bench, view)."""
+"""The `twin` command: a thin layer over the library (run, bench, view, sweep, report)."""
 
 from __future__ import annotations
 
@@ -141,3 +141,59 @@ def view(run_dir: Annotated[Path, typer.Argument(help="A run folder with recordi
     if not rrd.is_file():
         _fail(f"{rrd}: no recording (was the run made with --rerun none?)", 2)
     raise typer.Exit(subprocess.call([sys.executable, "-m", "rerun", str(rrd)]))
+
+
+@app.command()
+def sweep(
+    file: Annotated[Path, typer.Argument(help="Sweep TOML file (one sweep table: name, base, axes, bounds).")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="Sweep folder (default runs/sweeps/NAME).")] = None,
+    executor: Annotated[str, typer.Option("--executor", help="serial | process | ray")] = "process",
+    workers: Annotated[Optional[int], typer.Option("--workers", help="Parallel points (default: all CPUs).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Keep points whose folder says ok; run the rest.")] = False,
+    check: Annotated[bool, typer.Option("--check", help="Then check the sweep's bounds; exit 1 on a violation.")] = False,
+) -> None:
+    """Run every point of a sweep into DIR/points/<id>; write DIR/results.parquet and results.csv."""
+    from twin.sweep import SweepError, check_sweep_dir, load_sweep, run_sweep
+
+    out_dir = out
+    try:
+        spec = load_sweep(file)
+        out_dir = out or Path("runs") / "sweeps" / spec.name
+        summary = run_sweep(spec, out_dir, executor=executor, workers=workers, resume=resume,
+                            progress=sys.stderr.isatty())
+    except SweepError as error:
+        _fail(str(error), 2)
+    except KeyboardInterrupt:
+        _fail(f"interrupted: every finished point is kept in {out_dir}; continue with --resume", 130)
+    typer.echo(summary.line())
+    if check:
+        verdicts = check_sweep_dir(out_dir)
+        for verdict in verdicts:
+            if verdict.fails:
+                typer.echo(verdict.line())
+        failing = sum(v.fails for v in verdicts)
+        xfail = {v.point for v in verdicts if v.kind == "xfail"}
+        xpass = {v.point for v in verdicts if v.kind == "xpass"}
+        typer.echo(f"bounds: {'FAIL' if failing else 'PASS'}: {failing} failing, expected failures at "
+                   f"{len(xfail)} points, unexpected passes at {len(xpass)} (all in {out_dir / 'report.md'} "
+                   "after twin report)")
+        if failing:
+            raise typer.Exit(1)
+
+
+@app.command()
+def report(
+    sweep_dir: Annotated[Path, typer.Argument(help="A sweep folder (twin sweep --out).")],
+    metric: Annotated[Optional[list[str]], typer.Option("--metric", help="Metric to plot (repeatable), e.g. xray.3dr.err3d_px_mean.")] = None,
+) -> None:
+    """Write SWEEP_DIR/report.md and report/*.png: each metric of interest against each axis."""
+    from twin.report import write_report
+    from twin.sweep import SweepError
+
+    if not (sweep_dir / "plan.json").is_file():
+        _fail(f"{sweep_dir}: not a sweep folder (no plan.json)", 2)
+    try:
+        path = write_report(sweep_dir, metric)
+    except (SweepError, ValueError) as error:
+        _fail(str(error), 2)
+    typer.echo(f"report -> {path}")
