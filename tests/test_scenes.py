@@ -9,9 +9,13 @@ from twin.run import simulate
 from conftest import SCENES
 
 
+SECONDS = 1.0
+"""A quarter of a breath: every sensor and pipeline front end runs; the suite stays short."""
+
+
 @pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
 def test_scene_runs_briefly_and_deterministically(path):
-    scenario = load_scenario(path, {"scenario.duration_s": 2.0})
+    scenario = load_scenario(path, {"scenario.duration_s": SECONDS})
     runs = [simulate(scenario, keep_kinect_frames=True) for _ in range(2)]
     first, second = (run.gt.arrays() for run in runs)
     for key, value in first.items():
@@ -27,7 +31,7 @@ def test_scene_runs_briefly_and_deterministically(path):
         kinect = runs[0].sensors["kinect"].arrays()
         assert np.all(np.isfinite(kinect["t_s"])) and np.all(np.isfinite(kinect["depth_m"]))
         assert (kinect["depth_m"] > 0).mean() > 0.1  # the units see the torso and the couch
-    assert len(first["t_s"]) == int(2.0 * scenario.scenario.gt_rate_hz) + 1
+    assert len(first["t_s"]) == int(SECONDS * scenario.scenario.gt_rate_hz) + 1
     # The tumor moves (every scene breathes), and by less than the physiological bound.
     travel_mm = np.ptp(first["tumor_center_m"], axis=0) * 1e3
     assert 0.5 < travel_mm.max() < 60.0
