@@ -8,13 +8,12 @@ exits 2. Units are in the key names (mm, s, Hz); the library converts to SI at u
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from twin.schema import Frozen, ScenarioError
+from twin.schema import Frozen, ScenarioError, read_toml
 
 from twin.sensors.kinect import KinectConfig  # noqa: E402
 from twin.sensors.marker_tracker import MarkerTrackerConfig  # noqa: E402
@@ -318,12 +317,7 @@ def parse_scenario(data: dict[str, Any], *, source: Path | None = None) -> Scena
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
     """Read and validate a scenario file; `overrides` maps dotted keys to values."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ScenarioError(f"{path}: not valid TOML: {error}") from None
+    data = read_toml(path, "scenario")
     for dotted, value in (overrides or {}).items():
         set_dotted(data, dotted, value)
     return parse_scenario(data, source=path.resolve())

@@ -82,6 +82,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from twin.config import Scenario, ScenarioError, parse_scenario, scenario_to_toml, set_dotted
+from twin.schema import read_toml
 
 SWEEP_KEYS = ("name", "base", "replicates", "seed", "drop", "set", "axes", "bounds", "xfail", "description")
 DROPPABLE = ("markers", "kinect", "xray", "tracking", "surface")
@@ -297,12 +298,7 @@ def point_id(scenario: Scenario) -> str:
 def load_sweep(path: str | Path) -> Sweep:
     """Read and check a sweep file (not yet its points: `Sweep.points()`); raises SweepError."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SweepError(f"{path}: no such sweep file") from None
-    except tomllib.TOMLDecodeError as error:
-        raise SweepError(f"{path}: not valid TOML: {error}") from None
+    data = read_toml(path, "sweep", SweepError)
     extra = sorted(set(data) - {"sweep"})
     if extra or "sweep" not in data:
         raise SweepError(f"{path}: a sweep file holds one [sweep] table"
