@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from twin.surface.cloud import (Cloud, CloudScene, DenoiseParams, DepthFrame, ICPParams, PairSynchronizer,
-                                SegmentParams, back_project, bilateral_depth, fuse, mls_smooth, register_icp,
+                                SegmentParams, bilateral_depth, fuse, mls_smooth, register_icp,
                                 remove_outliers, segment)
 from twin.surface.voxel import SurfaceInputError
 
@@ -64,14 +64,15 @@ def test_bilateral_filter_reduces_noise_on_a_plane_and_keeps_the_step_and_the_in
     assert np.all(np.abs(out[10:50, 33] - 1.1) < 4 * sigma)
 
 
-def test_back_projection_puts_a_fronto_parallel_plane_at_its_world_height():
+def test_fusion_puts_a_fronto_parallel_plane_at_its_world_height():
     world_from_cam = np.eye(4)
     world_from_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])     # looking down -z from 1.5 m
     world_from_cam[:3, 3] = [0.1, 0.2, 1.5]
+    scene = CloudScene(world_from_cam=np.stack([world_from_cam]), K=K, bed_from_world=np.zeros(3))
     depth = np.full((424, 512), 1.2, np.float32)
-    points, _ = back_project(depth, K, world_from_cam)
-    np.testing.assert_allclose(points[:, 2], 1.5 - np.float32(1.2), atol=1e-12)   # the float32 depth, exactly
-    center = points[(np.abs(points[:, 0] - 0.1) < 1e-3) & (np.abs(points[:, 1] - 0.2) < 1e-3)]
+    cloud = fuse([frame(0.0, 0, depth)], scene)
+    np.testing.assert_allclose(cloud.points_m[:, 2], 1.5 - np.float32(1.2), atol=1e-12)   # the float32 depth, exactly
+    center = cloud.points_m[(np.abs(cloud.points_m[:, 0] - 0.1) < 1e-3) & (np.abs(cloud.points_m[:, 1] - 0.2) < 1e-3)]
     assert len(center)  # the principal point lands under the camera
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from twin.sensors.kinect import Intrinsics, depth_to_points
 from twin.surface.voxel import SurfaceInputError
 
 
@@ -138,19 +139,10 @@ def frame_set_time_s(frames: Sequence[DepthFrame]) -> float:
     return float(np.mean([f.t_s for f in frames]))
 
 
-def back_project(depth_m: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 1-2 composed: valid depth pixels to world points. Returns (N, 3) m and (N, 2) (v, u)."""
-    v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u].astype(np.float64)
-    x = (u - K[0, 2]) * (z / K[0, 0])
-    y = (v - K[1, 2]) * (z / K[1, 1])
-    R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
-    # three fused multiply-adds per axis: a (N, 3) @ (3, 3) product went through BLAS
-    # threads and took 20x longer on the busy 2-core machine
-    world = np.empty((len(z), 3))
-    for a in range(3):
-        world[:, a] = R[a, 0] * x + R[a, 1] * y + R[a, 2] * z + t[a]
-    return world, np.stack([v, u], axis=1)
+def intrinsics_of(K: np.ndarray, shape: tuple[int, int]) -> Intrinsics:
+    """The Kinect's Intrinsics from a (3, 3) camera matrix and an (H, W) image shape."""
+    return Intrinsics(width_px=int(shape[1]), height_px=int(shape[0]), fx_px=float(K[0, 0]), fy_px=float(K[1, 1]),
+                      cx_px=float(K[0, 2]), cy_px=float(K[1, 2]))
 
 
 # --- stage 2: denoising ----------------------------------------------------------------------
@@ -211,7 +203,7 @@ def fuse(frames: Sequence[DepthFrame], scene: CloudScene, params: DenoiseParams 
         pose = scene.world_from_cam[f.camera]
         if cam_correction is not None:
             pose = cam_correction[f.camera] @ pose
-        p, vu = back_project(bilateral_depth(f.depth_m, params), scene.K, pose)
+        p, vu = depth_to_points(bilateral_depth(f.depth_m, params), intrinsics_of(scene.K, f.depth_m.shape), pose)
         points.append(p)
         colors.append(f.color[vu[:, 0], vu[:, 1]])
         cams.append(np.full(len(p), f.camera))
