@@ -89,7 +89,7 @@ from twin.surface.voxel import (
 __all__ = [
     "VOXEL_M", "CausalPhaseDetector", "CorrelationEvaluation", "CorrelationParams", "LLEParams", "LLEResult",
     "MarkerBaseline", "MarkerPCA", "PCAResult", "PhysicalFeatures", "SurfaceCorrelation",
-    "SurfaceFeatures", "SurfaceInputError", "SurfaceParams", "TemplateBox", "TwoPhaseModel", "VoxelGrid",
+    "SurfaceFeatures", "SurfaceInputError", "SurfaceParams", "TemplateBox", "TwoPhaseModel", "VoxelGrid", "best_dimension",
     "causal_phases", "evaluate_split", "feature_vector", "find_extrema", "fit_lle", "fit_pca", "fit_single",
     "fit_two_phase", "front_end_params", "marker_baseline", "marker_pca", "mesh_area_m2", "mesh_volume_m3", "occupancy_vectors",
     "pearson", "pearson_per_dimension", "physical_features", "principal_motion_range_m", "rmse",
@@ -199,6 +199,14 @@ class SurfaceCorrelation:
     evaluation: CorrelationEvaluation
 
 
+def best_dimension(features: SurfaceFeatures, target_train: np.ndarray) -> int:
+    """Index j (0-based) of the psi among psi_1 .. psi_d that correlates most (|Pearson|) with
+    the target over the training frames (the first len(target_train)): the paper's Table 1
+    procedure, which found one dimension above 0.9 and kept it."""
+    n_train = len(target_train)
+    return int(np.nanargmax([abs(pearson(features.psi[:n_train, j], target_train)) for j in range(features.lle.d)]))
+
+
 def surface_correlation(features: SurfaceFeatures, target: np.ndarray, *, sample_rate_hz: float,
                         params: SurfaceParams = SurfaceParams()) -> SurfaceCorrelation:
     """Stage 13 on the voxel feature: r is the psi among psi_1 .. psi_d that correlates most
@@ -209,9 +217,7 @@ def surface_correlation(features: SurfaceFeatures, target: np.ndarray, *, sample
     y = np.asarray(target, float)
     if y.ndim != 1 or len(y) != len(features.psi):
         raise SurfaceInputError(f"target must be (n = {len(features.psi)},) at the frames' times, got shape {y.shape}")
-    n_train = round(params.correlation.train_fraction * len(y))
-    train_r = [abs(pearson(features.psi[:n_train, j], y[:n_train])) for j in range(features.lle.d)]
-    j = int(np.nanargmax(train_r))
+    j = best_dimension(features, y[:round(params.correlation.train_fraction * len(y))])
     r = features.psi[:, j]
     return SurfaceCorrelation(
         dimension=j, surrogate=r, pearson_dims=pearson_per_dimension(features.psi, y),

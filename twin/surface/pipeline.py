@@ -247,7 +247,7 @@ def estimate_tumor(t_s: np.ndarray, grids: list[VoxelGrid], label_t_s: np.ndarra
 
     t_s: (n,) frame times; grids: their voxel models; label_*: planning labels (t, (L, 3) m)
     covering the training part; marker_*: the tracker's samples (t, (S, M, 3), NaN unseen)."""
-    from twin.surface import SurfaceParams, surface_features
+    from twin.surface import SurfaceParams, best_dimension, surface_features
     from twin.surface.correlation import evaluate_split
     from twin.surface.lle import pearson
     from twin.surface.marker import marker_baseline
@@ -270,8 +270,7 @@ def estimate_tumor(t_s: np.ndarray, grids: list[VoxelGrid], label_t_s: np.ndarra
     rate_hz = (n - 1) / (t_s[-1] - t_s[0])
     features = surface_features(grids, params)
     si_train = labels[:, 1]
-    train_r = [abs(pearson(features.psi[:n_train, j], si_train)) for j in range(features.lle.d)]
-    j = int(np.nanargmax(train_r))
+    j = best_dimension(features, si_train)
     r = features.psi[:, j]
     ev = evaluate_split(r, target, corr, sample_rate_hz=rate_hz)
     arrays = {
