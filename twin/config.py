@@ -228,9 +228,9 @@ class SurfaceConfig(Frozen):
     voxel_mm: Annotated[float, Field(ge=1.0, le=20.0)] = 5.0
     """Voxel edge, mm (the paper: 5 mm)."""
     n_neighbors: Annotated[int, Field(ge=2, le=100)] = 30
-    """LLE neighbours K (the paper gives none). On noisy Kinect voxel models of the regular
-    scene (20 s, 600 frames) K = 8 / 12 / 20 / 30 gave test RMSE 0.67 / 0.53 / 0.46 / 0.43 mm:
-    more neighbours average the binary voxels' noise."""
+    """LLE neighbours K (the paper gives none). On noisy Kinect voxel models of regular Lujan
+    breathing (20 s, 600 frames, rib-cage share 0.4 varying 20 % per breath) K = 8 / 12 / 20 /
+    30 gave test RMSE 0.67 / 0.53 / 0.46 / 0.43 mm: more neighbours average the binary voxels' noise."""
     n_components: Annotated[int, Field(ge=1, le=20)] = 10
     """LLE dimensions computed (the paper's Table 1: 10)."""
     contribution: Annotated[float, Field(gt=0.0, le=1.0)] = 0.75
