@@ -455,10 +455,11 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     return sim
 
 
-def _save(out_dir: Path, sim: Simulation, save_obs: bool) -> None:
-    """gt.npz, and with save_obs the sensors' obs/*.npz (also for a failed run: what there is)."""
+def _save(out_dir: Path, sim: Simulation, save_obs: bool, gt: dict[str, np.ndarray] | None = None) -> None:
+    """gt.npz (`gt`: the log's arrays if already built), and with save_obs the sensors'
+    obs/*.npz (also for a failed run: what there is)."""
     if len(sim.gt):
-        save_gt(out_dir / "gt.npz", sim.gt.arrays())
+        save_gt(out_dir / "gt.npz", sim.gt.arrays() if gt is None else gt)
     if save_obs:
         (out_dir / "obs").mkdir(exist_ok=True)
         for name, sampler in sim.sensors.items():
@@ -496,13 +497,13 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
                                                           random_streams(scenario).pipelines, recorder)
                 estimates.update(xray_estimates)
                 sensor_metrics["xray"].update(xray_metrics)
+            gt = sim.gt.arrays()
             failures: list[str] = []
             if scenario.surface is not None:
                 from twin.surface.voxel import SurfaceInputError
 
                 try:
-                    surface_estimates, sensor_metrics["surface"] = estimate_surface(
-                        scenario, sim, sim.gt.arrays(), recorder)
+                    surface_estimates, sensor_metrics["surface"] = estimate_surface(scenario, sim, gt, recorder)
                     estimates.update(surface_estimates)
                 except SurfaceInputError as error:
                     sensor_metrics["surface"] = {"error": str(error)}
@@ -514,8 +515,7 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
         (out_dir / "status").write_text(f"error: {message}\n")
         raise
     wall_s = time.perf_counter() - started
-    _save(out_dir, sim, save_obs)
-    gt = sim.gt.arrays()
+    _save(out_dir, sim, save_obs, gt)
     np.savez_compressed(out_dir / "estimates.npz", **estimates)
     metrics = {
         "gt": motion_metrics(gt),
