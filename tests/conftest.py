@@ -6,6 +6,11 @@ import pytest
 # Headless rendering goes through EGL (Mesa on the CPU); set before any GL import.
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Each xdist worker has a core: no BLAS, OpenMP (Open3D) or llvmpipe (Mesa's renderer)
+    # thread pools fighting over both. numba keeps its threads (tests compare 1 against many).
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = sorted((ROOT / "scenes").glob("*.toml"))
@@ -19,3 +24,16 @@ def write_toml(tmp_path):
         path.write_text(text)
         return path
     return write
+
+
+SPREAD_MODULES = {"test_scenes", "test_fidelity"}
+"""Modules whose tests share no fixture: each test may go to either xdist worker."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's loadgroup: a module's tests stay on one worker (its module-scoped
+    fixtures, often a whole run, are built once), except in SPREAD_MODULES and tests that name
+    their own `xdist_group` (an expensive test that shares nothing, so it can run beside them)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None and item.module.__name__ not in SPREAD_MODULES:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

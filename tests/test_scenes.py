@@ -16,6 +16,9 @@ SECONDS = 1.0
 @pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
 def test_scene_runs_briefly_and_deterministically(path):
     scenario = load_scenario(path, {"scenario.duration_s": SECONDS})
+    if scenario.surface is not None:  # the faithful cross-check is compared nowhere here (its
+        # IoU is tests/test_surface_pipeline.py's): the fast front end alone, as the run streams it
+        scenario = scenario.model_copy(update={"surface": scenario.surface.model_copy(update={"check_every_s": 0.0})})
     runs = [simulate(scenario, keep_kinect_frames=True) for _ in range(2)]
     first, second = (run.gt.arrays() for run in runs)
     for key, value in first.items():

@@ -69,13 +69,18 @@ def test_estimates_follow_the_contract(regular):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("surface_hysteresis")  # its own run: may go beside the regular run's tests
 def test_two_phase_model_beats_a_single_polynomial_with_hysteresis(tmp_path_factory):
-    _, surface, _ = _run(tmp_path_factory, "hysteresis", 20.0, **{"surface.check_every_s": 0.0})
+    # At 15 Hz (half the Kinect rate, half the cost): 300 frame sets over five breaths, still
+    # 75 per breath for eq. 5's two branches; the comparison needs the loop, not the rate.
+    _, surface, _ = _run(tmp_path_factory, "hysteresis", 20.0, **{"surface.check_every_s": 0.0,
+                                                                   "kinect.rate_hz": 15.0, "surface.rate_hz": 15.0})
+    assert surface["frames"] == 300 and surface["frames_failed"] == 0, surface
     assert surface["rmse_feature_mm"] < surface["rmse_feature_single_mm"], surface
 
 
 def test_a_run_too_short_for_the_model_keeps_everything_else(tmp_path):
-    scenario = load_scenario(ROOT / "scenes" / "regular.toml", {"scenario.duration_s": 1.0})
+    scenario = load_scenario(ROOT / "scenes" / "regular.toml", {"scenario.duration_s": 1.0, "surface.check_every_s": 0.0})
     scenario = scenario.model_copy(update={"xray": None, "tracking": None})
     with pytest.raises(PipelineError, match="surface: "):
         run_scenario(scenario, tmp_path, rerun="none")
@@ -115,7 +120,8 @@ def test_a_sequence_too_short_for_lle_is_a_clear_error():
 
 
 def test_the_pipeline_rerun_offline_from_saved_frames_gives_the_same_voxels():
-    scenario = load_scenario(ROOT / "scenes" / "regular.toml", {"scenario.duration_s": 1.0})
+    # The fast front end is what the run streams and offline reruns (no faithful cross-check).
+    scenario = load_scenario(ROOT / "scenes" / "regular.toml", {"scenario.duration_s": 1.0, "surface.check_every_s": 0.0})
     sim = simulate(scenario.model_copy(update={"xray": None, "tracking": None}), keep_kinect_frames=True)
     obs = sim.sensors["kinect"].arrays()
     scene = CloudScene(world_from_cam=obs["world_from_cam_est"], K=obs["K"], bed_from_world=sim.surface.scene.bed_from_world)

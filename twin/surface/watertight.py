@@ -45,8 +45,8 @@ class WatertightParams:
     """Surface points within this of a waist boundary point give the wall's local slope."""
     poisson_depth: int = 7
     """Octree depth of the Poisson reconstruction: 2^7 cells over the ~0.6 m cloud is 4.7 mm,
-    the voxel size; depth 8 (2.3 mm) changes the voxel model little and costs 4x (see
-    experiments/bench_surface.py)."""
+    the voxel size; depth 8 (2.3 mm) changes the voxel model little and costs much more
+    (experiments/results/notes/surface_front_end.md)."""
 
 
 @dataclass(frozen=True)
@@ -140,8 +140,9 @@ def watertight_cloud(cloud: Cloud, boundaries: Boundaries, params: WatertightPar
 
     z_plane_m: PL's height if already known (the pipeline fixes it on the first frame: the
     couch and the segmentation's cut do not move, and a PL re-estimated per frame that
-    crosses a voxel boundary flips a whole layer of voxels, which split LLE's neighbour
-    graph into pieces on a noisy 8 s run); None estimates it from this frame.
+    crosses a voxel boundary flips a whole layer of voxels, which can split LLE's neighbour
+    graph into pieces: experiments/results/notes/surface_front_end.md); None estimates it
+    from this frame.
 
     Returns (M, 3) points and (M, 3) unit normals, world m.
     """
@@ -176,11 +177,15 @@ def poisson_mesh(points_m: np.ndarray, normals: np.ndarray, params: WatertightPa
     """Stage 8: screened Poisson surface reconstruction (Kazhdan et al. 2006; Open3D
     `create_from_point_cloud_poisson`) of the oriented watertight cloud: the indicator
     function's isosurface, closed by construction (no density trimming, which would open it).
+    Single-threaded: Open3D 0.20's multi-threaded PoissonRecon segfaults at random when the
+    cores are busy (isl-org/Open3D#7229, #6828; seen here under two pytest workers), and its
+    result is then thread-order dependent too (isl-org/Open3D#2117).
     Returns vertices (V, 3) m and faces (F, 3)."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points_m, np.float64)))
     pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, np.float64))
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=params.poisson_depth)
+        mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=params.poisson_depth,
+                                                                          n_threads=1)
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
 
 
