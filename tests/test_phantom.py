@@ -1,3 +1,5 @@
+import re
+
 import mujoco
 import numpy as np
 import open3d as o3d
@@ -6,6 +8,7 @@ import trimesh
 
 from twin.config import parse_scenario
 from twin.phantom import Phantom, SimulationError
+from twin.phantom.sim import DRIVE_STABLE_W_DT
 from twin.phantom.anatomy import build_anatomy
 from twin.config import PhantomConfig, TumorConfig, ScenarioError
 
@@ -100,10 +103,35 @@ def test_deterministic_for_its_seed():
     assert not np.allclose(first, other)  # another seed draws another first breath
 
 
-def test_diverging_stiffness_is_a_clear_error():
-    sc = parse_scenario({"scenario": {"duration_s": 1.0}, "phantom": {"young_kpa": 200.0, "timestep_s": 0.02}})
-    with pytest.raises(SimulationError, match=r"diverged at t = 0\.020 s .*phantom\.young_kpa = 200\.0 too stiff"):
-        Phantom(sc, np.random.default_rng(0)).state_at(1.0)
+def test_drive_beyond_its_stable_step_diverges_with_a_clear_error():
+    """The drive is explicit (semi-implicit Euler on x'' = -w^2 x - 2w x'), stable only for
+    w dt <= 2 (sqrt 2 - 1) = 0.83; 30 Hz at 20 ms is w dt = 3.8, so the first step of the
+    calibration's static solve (mode held at 1 from rest) already leaves the 15 cm bound, on
+    any MuJoCo: the force is twin's, not MuJoCo's elasticity."""
+    sc = parse_scenario({"scenario": {"duration_s": 1.0}, "phantom": {"drive_hz": 30.0, "timestep_s": 0.02}})
+    assert 2 * np.pi * 30.0 * 0.02 > 4 * DRIVE_STABLE_W_DT
+    with pytest.raises(SimulationError) as info:
+        Phantom(sc, np.random.default_rng(0))
+    message = str(info.value)
+    assert "\n" not in message
+    assert re.match(r"simulation diverged at t = 0\.020 s of the drive calibration's static solve "
+                    r"\(non-finite or runaway node positions\); likely phantom\.drive_hz = 30\.0 too high for "
+                    r"phantom\.timestep_s = 0\.02", message), message
+
+
+def test_a_nan_in_the_state_is_reported_at_the_step_that_met_it():
+    """A NaN velocity put into MuJoCo's live data (Phantom.data) mid-run: MuJoCo warns and resets
+    its data, time included; the error names the step's own time and the warning."""
+    phantom = Phantom(parse_scenario({"scenario": {"duration_s": 1.0}, "phantom": {"resolution": "coarse"}}),
+                      np.random.default_rng(0))
+    dt = phantom.scenario.phantom.timestep_s
+    phantom.state_at(0.5)
+    phantom.data.qvel[phantom._free_dofs[0]] = np.nan
+    with pytest.raises(SimulationError) as info:
+        phantom.state_at(0.6)
+    message = str(info.value)
+    assert message.startswith(f"simulation diverged at t = {0.5 + dt:.3f} s (mjWARN_BADQVEL); likely "), message
+    assert "phantom.young_kpa = 3.0" in message and "phantom.timestep_s = 0.01" in message
 
 
 def test_mujoco_model_is_the_configured_flex(phantom):

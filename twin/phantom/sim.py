@@ -51,6 +51,8 @@ TUMOR_ANCHOR_NODES = 8
 CALIBRATION_STEPS = 60
 """Steps for a held mode to settle (at the default drive the tissue settles in about 30)."""
 CALIBRATION_ROUNDS = 3
+DRIVE_STABLE_W_DT = 2.0 * (np.sqrt(2.0) - 1.0)
+"""Largest w dt at which the explicit critically damped drive is stable (see Phantom._check)."""
 MAX_DISPLACEMENT_M = 0.15
 """A node further than this from rest means the simulation has left physiology: diverged."""
 
@@ -231,8 +233,9 @@ class Phantom:
         for _ in range(CALIBRATION_STEPS):
             d.qfrc_applied[self._free_dofs] = self._dof_mass * (self._kp * (target - d.qpos[self._free_dofs])
                                                                 - self._kd * d.qvel[self._free_dofs])
+            t_reached_s = d.time + m.opt.timestep
             mujoco.mj_step(m, d)
-            self._check()
+            self._check(t_reached_s, " of the drive calibration's static solve")
         snap = self._snapshot()
         skin = self._skin_embedding.apply(snap.nodes_m) - self.anatomy.organs["skin"].vertices_m
         return snap.tumor_pos_m - self.anatomy.tumor_center_m, skin
@@ -313,23 +316,27 @@ class Phantom:
         x_err = (a * self._phi_a[free] + c * self._phi_c[free]).ravel() - d.qpos[self._free_dofs]
         v_err = (da * self._phi_a[free] + dc * self._phi_c[free]).ravel() - d.qvel[self._free_dofs]
         d.qfrc_applied[self._free_dofs] = self._dof_mass * (self._kp * x_err + self._kd * v_err)
+        t_reached_s = d.time + m.opt.timestep
         mujoco.mj_step(m, d)
-        self._check()
+        self._check(t_reached_s)
 
-    def _check(self) -> None:
+    def _check(self, t_reached_s: float, stage: str = "") -> None:
+        """Raise SimulationError if the step that was to reach t_reached_s failed. MuJoCo resets
+        its data (time included) on a bad qpos/qvel/qacc, so the time is the step's, not d.time."""
         d = self.data
         warned = [mujoco.mjtWarning(i).name for i in range(len(d.warning)) if d.warning[i].number > 0]
         runaway = not np.all(np.isfinite(d.qpos)) or np.abs(d.qpos[self._free_dofs]).max() > MAX_DISPLACEMENT_M
         if warned or runaway:
             ph = self.scenario.phantom
             what = ", ".join(warned) if warned else "non-finite or runaway node positions"
-            # Elasticity sits in MuJoCo's M+K solve (an ill-conditioned one warns about inertia);
-            # the drive is explicit and stable for w dt below about 2.
-            if not warned and 2 * np.pi * ph.drive_hz * ph.timestep_s > 1.0:
+            # Elasticity sits in MuJoCo's M+K solve (an ill-conditioned one warns about inertia).
+            # The drive is explicit: semi-implicit Euler on x'' = -w^2 x - 2w x' is stable only
+            # for h = w dt <= 2 (sqrt 2 - 1) = 0.83 (det 1 - 2h, trace 2 - 2h - h^2 of its update).
+            if not warned and 2 * np.pi * ph.drive_hz * ph.timestep_s > DRIVE_STABLE_W_DT:
                 cause = f"phantom.drive_hz = {ph.drive_hz} too high for phantom.timestep_s = {ph.timestep_s}"
             else:
                 cause = f"phantom.young_kpa = {ph.young_kpa} too stiff for phantom.timestep_s = {ph.timestep_s}"
-            raise SimulationError(f"simulation diverged at t = {d.time:.3f} s ({what}); likely {cause}: "
+            raise SimulationError(f"simulation diverged at t = {t_reached_s:.3f} s{stage} ({what}); likely {cause}: "
                                   "lower it or the timestep")
 
     def advance_to(self, t_s: float) -> None:
