@@ -1,4 +1,5 @@
 import pytest
+from pydantic import ValidationError
 
 from twin.config import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_to_toml
 from conftest import SCENES
@@ -60,7 +61,32 @@ def test_inconsistent_keys(tables, match):
         parse_scenario(tables)
 
 
-def test_configs_are_frozen():
-    scenario = parse_scenario({})
-    with pytest.raises(Exception):
-        scenario.breathing.period_s = 3.0
+ALL_TABLES = {"markers": {}, "kinect": {}, "xray": {}, "tracking": {"methods": ["3dr"]}, "surface": {}}
+
+
+@pytest.mark.parametrize("component, field, value", [
+    (None, "breathing", None),             # the scenario itself: no component swapped in place
+    ("scenario", "duration_s", 5.0),
+    ("breathing", "period_s", 3.0),
+    ("tumor", "radius_mm", 20.0),
+    ("phantom", "young_kpa", 6.0),
+    ("markers", "noise_mm", 0.5),
+    ("kinect", "rate_hz", 15.0),
+    ("xray", "size_px", 256),
+    ("tracking", "n_hypotheses", 100),
+    ("surface", "rate_hz", 15.0),
+])
+def test_configs_are_frozen(component, field, value):
+    """Assignment to any config, top level or component, is pydantic's frozen_instance error
+    (not some other failure, e.g. a validation error of the value) and leaves the value as it was;
+    variants are made with model_copy(update=...)."""
+    scenario = parse_scenario(ALL_TABLES)
+    config = scenario if component is None else getattr(scenario, component)
+    before = getattr(config, field)
+    assert before != value                 # the assignment would be visible
+    with pytest.raises(ValidationError, match="Instance is frozen") as info:
+        setattr(config, field, value)
+    assert [(e["type"], e["loc"]) for e in info.value.errors()] == [("frozen_instance", (field,))]
+    assert getattr(config, field) == before
+    variant = config.model_copy(update={field: value})
+    assert getattr(variant, field) == value and getattr(config, field) == before

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from twin.config import parse_scenario
@@ -178,18 +179,65 @@ def test_cross_calibration_without_noise_is_exact_to_01_mm(phantom, rest, breath
     assert result.err_max_mm < 0.1
 
 
-def test_cross_calibration_with_noise_is_within_4_mm(phantom, rest, breathing):
-    """All imperfections on: the paper's bound, max distance error within 4 mm, over 4 markers at
-    3 breathing states. Single-frame sphere centers of an 11.5 mm marker (about 15 pixels per
-    unit) scatter by ~2 mm RMS under the Kinect noise (mostly the 1.6 px edge jitter); over six
-    seeds the max of 12 was 2.6-4.1 mm, this seed 3.5 mm. The transform itself is better."""
-    cal, result, (rot_deg, trans_mm) = _cross_calibration(phantom, rest, breathing, noise=True)
+NOISY_SEEDS = range(8)
+"""Seeds of the noisy cross-calibration (about 3 s each)."""
+MEASURED_RMS_MM = 1.97
+"""Pooled RMS of the 360 per-marker errors (4 markers x 3 states) of seeds 0-29, mm. They fit
+a Maxwell distribution (isotropic 3D Gaussian error, sigma = 1.97 / sqrt 3 = 1.14 mm per axis;
+Kolmogorov-Smirnov p = 0.14). Per seed: max 2.1-5.7 mm (4 mm exceeded by 2 of 30 seeds), RMS
+1.5-2.6 mm; rotation error 0.07-0.57 deg, translation error 0.8-2.1 mm. Single-frame sphere
+centers of an 11.5 mm marker (about 15 pixels per unit) scatter that much under the Kinect
+noise (mostly the 1.6 px edge jitter); the transform itself is better."""
+MS_SEED_STD_MM2 = 1.11
+"""Standard deviation over seeds 0-29 of a seed's mean square error (of its 12 errors), mm^2
+(the Maxwell model's: 0.91)."""
+SEED_RISK = 1e-5
+"""Chance that a seed breaks a per-seed bound under the Maxwell model. Small, because the
+measured tail is heavier than the model's: seed 7's 5.7 mm has model probability 1.6e-4 per
+seed, and 3 of the 360 errors exceed 4 mm where the model expects 2.2."""
+
+
+@pytest.fixture(scope="module")
+def noisy(phantom, rest, breathing):
+    return {seed: _cross_calibration(phantom, rest, breathing, noise=True, seed=seed) for seed in NOISY_SEEDS}
+
+
+@pytest.mark.parametrize("seed", NOISY_SEEDS)
+def test_cross_calibration_with_noise_per_seed(noisy, seed):
+    """All imperfections on. The 12 errors of a seed as 12 draws of the Maxwell distribution of
+    the measured RMS: their max and their RMS (sigma * sqrt(chi2_36 / 12)) stay below the
+    quantiles of risk SEED_RISK. The error against the tracker's own (noisy) sample (the
+    paper's Fig. 9) differs from the error against the truth by at most the tracker's noise at
+    that marker (triangle inequality): 0.25 mm RMS in 3D, so below its max-of-12 quantile."""
+    cal, result, (rot_deg, trans_mm) = noisy[seed]
+    sigma_mm = MEASURED_RMS_MM / np.sqrt(3)
+    n = result.err_mm.size
+    max_bound_mm = stats.maxwell.ppf((1 - SEED_RISK) ** (1 / n), scale=sigma_mm)       # 6.3 mm
+    rms_bound_mm = sigma_mm * np.sqrt(stats.chi2.ppf(1 - SEED_RISK, 3 * n) / n)         # 3.0 mm
+    tracker_bound_mm = stats.maxwell.ppf((1 - SEED_RISK) ** (1 / n), scale=0.25 / np.sqrt(3))  # 0.8 mm
     assert cal.ok and cal.n_pairs >= 12, cal.reason
-    assert result.n_missing == 0
-    assert result.err_max_mm < 4.0
-    assert result.err_rms_mm < 2.5
-    assert np.nanmax(result.err_vs_tracker_mm) < 4.5      # the paper's Fig. 9 error, tracker noise included
-    assert rot_deg < 1.0 and trans_mm < 5.0
+    assert result.n_missing == 0 and n == 12
+    assert result.err_max_mm < max_bound_mm, (result.err_max_mm, max_bound_mm)
+    assert result.err_rms_mm < rms_bound_mm, (result.err_rms_mm, rms_bound_mm)
+    assert np.abs(result.err_vs_tracker_mm - result.err_mm).max() < tracker_bound_mm
+    assert rot_deg < 1.0 and trans_mm < 5.0   # 1.8 and 2.4 times the worst of the 30 measured seeds
+
+
+def test_cross_calibration_with_noise_is_within_4_mm(noisy):
+    """The paper's bound, max distance error within 4 mm, holds for the max of one seed's 12
+    errors in only ~93 % of seeds under the noise model (28 of 30 measured). What the model
+    supports for every set of seeds is the share within 4 mm: 1 - 0.6 % per error; of the
+    96 errors of the 8 seeds, 5 or more beyond 4 mm (below 95 % within) has probability 1.3e-3
+    even at the measured 3/360 rate (binomial).
+    Pooled over the seeds the RMS is a sharper check of the calibration: the mean square of
+    8 seeds has standard error MS_SEED_STD / sqrt 8; 4 of those above the measured RMS is
+    2.34 mm (8-seed windows of seeds 0-29: 1.90-2.12 mm). A systematic error of 1.5 mm at
+    every marker would give sqrt(1.90^2 + 1.5^2) = 2.42 mm."""
+    errors = np.concatenate([result.err_mm.ravel() for _, result, _ in noisy.values()])
+    assert stats.maxwell.sf(4.0, scale=MEASURED_RMS_MM / np.sqrt(3)) < 0.01   # the model's 0.6 %
+    assert len(errors) == 96 and np.mean(errors < 4.0) >= 0.95, np.sort(errors)[-6:]
+    rms_bound_mm = np.sqrt(MEASURED_RMS_MM**2 + 4 * MS_SEED_STD_MM2 / np.sqrt(len(noisy)))
+    assert np.sqrt(np.mean(errors**2)) < rms_bound_mm, (np.sqrt(np.mean(errors**2)), rms_bound_mm)
 
 
 def test_a_marker_never_visible_is_reported_not_a_crash(phantom, rest, breathing):

@@ -75,12 +75,17 @@ def test_bad_scenario_exits_2_with_one_line_and_writes_nothing(tmp_path):
 
 
 def test_diverging_run_is_reported_not_finished(tmp_path):
-    scene = tmp_path / "stiff.toml"
-    scene.write_text("[scenario]\nduration_s = 1.0\n[phantom]\nyoung_kpa = 200.0\ntimestep_s = 0.02\n")
+    # The explicit drive at w dt = 3.8, beyond its stable 0.83 (tests/test_phantom.py): diverges
+    # at the first step on every MuJoCo.
+    scene = tmp_path / "unstable.toml"
+    scene.write_text("[scenario]\nduration_s = 1.0\n[phantom]\ndrive_hz = 30.0\ntimestep_s = 0.02\n")
     out = tmp_path / "out"
     result = runner.invoke(app, ["run", str(scene), "--out", str(out), "--rerun", "none"])
-    assert result.exit_code == 1 and "diverged" in result.output
-    assert (out / "status").read_text().startswith("error: simulation diverged")
+    assert result.exit_code == 1 and result.output.count("\n") == 1, result.output
+    status = (out / "status").read_text()
+    assert status.startswith("error: simulation diverged at t = 0.020 s"), status
+    assert "phantom.drive_hz = 30.0 too high for phantom.timestep_s = 0.02" in status
+    assert "phantom.drive_hz = 30.0" in result.output
     assert not (out / "metrics.json").exists()
 
 
@@ -108,24 +113,40 @@ def test_xray_observations_agree_with_ground_truth(run_dir):
     assert np.allclose(xray["gt_center_m"], gt["tumor_center_m"][at])
 
 
+TRACKING_BOUND_PX = {"2dr": 2.0, "3dr": 2.0, "template": 6.0}
+"""Mean 3D error bounds on the 2 s default run, px at the isocenter (0.52 mm at 512). 2DR and
+3DR: about twice the paper's means (Table 1: 1.05 and 1.16 px); the geometry is exact on the
+twin, so what is left is the regression's own error. The NCC template follows the ribs as well
+as the tumor: 6 px, under what standing still scores. A tracker standing still scores over 7 px
+here (asserted below), so each bound tells tracking from standing still."""
+
+
 def test_tracking_estimates_are_scored_against_truth(run_dir):
     estimates = dict(np.load(run_dir / "estimates.npz"))
     xray = dict(np.load(run_dir / "obs" / "xray.npz"))
+    gt = load_gt(run_dir / "gt.npz")
     metrics = json.loads((run_dir / "metrics.json").read_text())["xray"]
     T = len(xray["t_s"])
-    px_m = metrics["px_at_isocenter_mm"] / 1e3
-    assert px_m == pytest.approx(0.4 / 512 * 1000 / 1500)  # 400 mm panel, 512 px, SAD/SDD = 2/3
-    for method in ("2dr", "3dr", "template"):
+    px_m = 0.4 / 512 * 1000 / 1500  # 400 mm panel, 512 px, SAD/SDD = 2/3 (scenes/regular.toml)
+    assert metrics["px_at_isocenter_mm"] == pytest.approx(px_m * 1e3)
+    # The truth straight from gt.npz, not the sensor's copy: the pairs fall on GT samples
+    # (5 Hz divides 50 Hz).
+    at = np.searchsorted(gt["t_s"], xray["t_s"] - 1e-9)
+    assert np.allclose(gt["t_s"][at], xray["t_s"], atol=1e-12)
+    truth_m = gt["tumor_center_m"][at]
+    still_px = np.linalg.norm(truth_m[1:] - truth_m[0], axis=1).mean() / px_m
+    assert still_px > 7.0, still_px
+    for method, bound_px in TRACKING_BOUND_PX.items():
         center, lost = estimates[f"xray_{method}_center_m"], estimates[f"xray_{method}_lost"]
         assert center.shape == (T, 3) and estimates[f"xray_{method}_uv_px"].shape == (T, 2, 2)
-        assert np.allclose(center[0], xray["gt_center_m"][0])  # frame 0: the given position
+        assert np.allclose(center[0], truth_m[0])  # frame 0: the given position
         scored = ~lost
         scored[0] = False
-        err_px = np.linalg.norm(center - xray["gt_center_m"], axis=1)[scored] / px_m
+        err_px = np.linalg.norm(center - truth_m, axis=1)[scored] / px_m
         m = metrics[method]
         assert m["err3d_px_mean"] == pytest.approx(err_px.mean()) and m["failure_rate"] == pytest.approx(lost[1:].mean())
-        # The tumor moves up to 30 px here; a tracker that stood still would be off by ~15 px on average.
-        assert m["err3d_px_mean"] < 10.0, (method, m)
+        assert lost[1:].mean() <= 0.2, (method, lost)  # most frames scored, not dropped as lost
+        assert err_px.mean() < bound_px < still_px, (method, err_px.mean())
 
 
 def test_recording_holds_the_xray_views(run_dir):

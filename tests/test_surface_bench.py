@@ -17,7 +17,8 @@ def test_bench_surface_writes_every_figure(tmp_path):
     assert result.exit_code == 0, result.output
     figures = json.loads(out.read_text())
     assert {"ms_per_frame_faithful", "ms_per_frame_fast", "s_lle_fit_200", "voxel_iou_fast_vs_faithful",
-            "reference_ms", "machine"} <= set(figures)
+            "reference_ms", "provenance"} <= set(figures)
+    assert figures["provenance"]["machine"]["cpus"] >= 1 and not figures["scenario"].startswith("/")
     assert {"faithful_mls", "faithful_poisson", "fast_heightfield"} <= set(figures["ms_per_stage"])
     assert figures["voxel_iou_fast_vs_faithful"] >= 0.98
     assert figures["ms_per_frame_fast"] < figures["ms_per_frame_faithful"]

@@ -21,8 +21,9 @@ from conftest import ROOT
 runner = CliRunner()
 CI_SWEEP = ROOT / "scenes" / "sweeps" / "ci.toml"
 
-# A point of about 1.5 s: 1 s of the coarse phantom, a 256 px X-ray pair at 5 Hz (6 pairs), 3DR
-# (1-3.5 px here: few frames, 300 hypotheses; the bound is loose, a broken tracker is far off).
+# A point of about 1.5 s: 1 s of the coarse phantom, a 256 px X-ray pair at 5 Hz (6 pairs), 3DR.
+# A 2 s breath, so the second is a whole inhale: the tumor moves 15 mm (14.9 px at the
+# isocenter, 1.04 mm px), and a tracker that stood still scores ~8 px (checked below).
 BASE = """\
 [scenario]
 name = "tiny"
@@ -30,7 +31,7 @@ duration_s = 1.0
 seed = 5
 gt_rate_hz = 25.0
 [breathing]
-period_s = 4.0
+period_s = 2.0
 chest_lag_s = 0.2
 [phantom]
 resolution = "coarse"
@@ -50,8 +51,11 @@ base = "base.toml"
 "tumor.contrast" = [0.4, 0.8]
 "xray.photons" = [1e5, 1e4]
 [sweep.bounds]
-"xray.3dr.err3d_px_mean" = { max = 4.0 }
+"xray.3dr.err3d_px_mean" = { max = 3.0 }
 """
+SMALL_BOUND_PX = 3.0
+"""3DR's bound in SMALL, px at the isocenter: about twice the paper's 1.63 px mean at 256x256
+(section 3); the real tracker scores 0.9-1.7 px on these points, one standing still ~8 px."""
 
 
 def write_sweep(folder: Path, sweep: str = SMALL, base: str = BASE) -> Path:
@@ -240,7 +244,8 @@ def test_ray_executor_gives_the_serial_table(ray_installed, serial_sweep, tmp_pa
 
 
 def test_failed_point_is_recorded_and_the_sweep_goes_on(tmp_path):
-    # Ground truth only; the default phantom diverges at a 20 ms step (within 0.1 s).
+    # Ground truth only; at a 20 ms step the default 12 Hz drive is at w dt = 1.5, beyond the
+    # explicit drive's stable 0.83 (twin.phantom.sim.DRIVE_STABLE_W_DT): it diverges on any MuJoCo.
     base = "[scenario]\nduration_s = 0.5\ngt_rate_hz = 10.0\n"
     sweep = '[sweep]\nname = "fails"\nbase = "base.toml"\n[sweep.axes]\n"phantom.timestep_s" = [0.01, 0.02, 0.008]\n'
     path = write_sweep(tmp_path, sweep, base)
@@ -363,6 +368,33 @@ def test_bounds_catch_a_broken_tracker(serial_sweep, tmp_path, monkeypatch):
     assert "VIOLATION point 0" in result.output and "xray.3dr.err3d_px_mean = " in result.output
 
 
+def test_bounds_catch_a_tracker_that_stands_still(tmp_path, monkeypatch):
+    import twin.tracking
+
+    real = twin.tracking.run_method
+
+    def motionless(method, *args, **kwargs):  # every frame at the given frame-0 position
+        result = real(method, *args, **kwargs)
+        still = np.repeat(result.center_m[:1], len(result.center_m), axis=0)
+        return dataclasses.replace(result, center_m=still, lost=np.zeros_like(result.lost))
+
+    monkeypatch.setattr(twin.tracking, "run_method", motionless)
+    path = write_sweep(tmp_path, SMALL.replace('"xray.photons" = [1e5, 1e4]\n', ""))  # 2 points
+    out = tmp_path / "still"
+    result = runner.invoke(app, ["sweep", str(path), "--out", str(out), "--executor", "serial", "--check"])
+    assert result.exit_code == 1 and "bounds: FAIL: 2 failing" in result.output, result.output
+    for row in read_table(out):
+        # Independently of the scorer: the mean distance of the true center from its frame-0
+        # position over the X-ray frames 1.. (what standing still scores), px at the isocenter.
+        run = out / row["run_dir"]
+        gt, xray = dict(np.load(run / "gt.npz")), json.loads((run / "metrics.json").read_text())["xray"]
+        at = np.searchsorted(gt["t_s"], np.arange(1, 6) / 5.0 - 1e-9)  # 5 Hz pairs at 25 Hz GT
+        still_px = np.linalg.norm(gt["tumor_center_m"][at] - gt["tumor_center_m"][0], axis=1).mean() \
+            * 1e3 / xray["px_at_isocenter_mm"]
+        assert still_px > 2 * SMALL_BOUND_PX, still_px
+        assert row["metrics.xray.3dr.err3d_px_mean"] == pytest.approx(still_px, rel=1e-6)
+
+
 def test_report_writes_markdown_and_plots(serial_sweep, tmp_path):
     _, summary = serial_sweep
     folder = tmp_path / "copy"
@@ -381,6 +413,7 @@ def test_report_writes_markdown_and_plots(serial_sweep, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ci_sweep")  # shares no fixture: may run beside the module's other tests
 def test_ci_sweep_keeps_its_bounds(tmp_path):
     """The CI sweep itself (scenes/sweeps/ci.toml, 24 points, ~1 min on 2 cores)."""
     out = tmp_path / "ci"

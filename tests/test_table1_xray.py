@@ -84,3 +84,13 @@ def test_bad_frames_is_one_line_error(capsys):
     with pytest.raises(SystemExit):
         table1.main(["--patients", "p11"])
     assert capsys.readouterr().err.startswith("error: --patients 'p11': allowed p01")
+
+
+def test_a_run_folder_is_reused_only_for_the_same_scenario_and_clean_revision(tmp_path, monkeypatch):
+    seq = table1.sequences([table1.PATIENTS[0]], ["regular"])[0]
+    revisions = iter(["a" * 40, "a" * 40, "b" * 40, "b" * 40, "b" * 40])
+    clean = iter([True, True, True, False, False])
+    monkeypatch.setattr(table1, "git_state", lambda: {"git_revision": next(revisions), "git_clean": next(clean)})
+    first, again, other_code, dirty, dirty_again = (table1.run_sequence(seq, 2, tmp_path)["reused"] for _ in range(5))
+    assert (first, again, other_code) == (False, True, False)  # a code change re-runs
+    assert (dirty, dirty_again) == (False, False)  # a dirty tree's runs are never reused

@@ -2,9 +2,11 @@
 
 import json
 
+import numpy as np
 from typer.testing import CliRunner
 
 from twin.cli import app
+from conftest import ROOT
 
 runner = CliRunner()
 
@@ -20,7 +22,10 @@ def test_bench_tracking_writes_every_figure_and_the_machine(tmp_path):
                     f"ms_per_frame_template_{size}"):
             assert bench[key] > 0.0, key
     assert bench["reference_ms"] > 0.0 and bench["reference_ms_after"] > 0.0
-    assert bench["machine"]["cpus"] >= 1 and "ms_train_3dr_512" in result.output
+    assert bench["provenance"]["machine"]["cpus"] >= 1 and "ms_train_3dr_512" in result.output
+    prov = bench["provenance"]  # twin.provenance: what every result file carries
+    assert {"git_revision", "git_clean", "packages", "machine", "command"} <= set(prov)
+    assert prov["packages"]["numpy"] == np.__version__ and str(ROOT) not in json.dumps(bench)
 
 
 def test_bench_tracking_too_few_frames_is_one_line_error():

@@ -1,5 +1,7 @@
 """Loss detection (twin/tracking/failure.py): a tracked tumor is never flagged, a lost one is."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -34,14 +36,81 @@ def test_probe_offsets_lie_on_the_scaled_box():
     assert probe_offsets(np.r_[np.zeros(9), 1.0, 1.0, 1.0], 1.0).shape == (26, 12)
 
 
-def test_novelty_is_0_at_the_held_out_hypotheses_and_1_at_the_probes():
+PYTHAGOREAN = [(3, 4), (1, 2, 2), (2, 3, 6), (1, 4, 8), (4, 4, 7), (2, 6, 9), (6, 6, 7), (8, 9, 12)]
+"""Integer tuples whose Euclidean norm is an integer (5, 3, 7, 9, 9, 11, 11, 17), with L1 / L2
+ratios from 1.4 to 1.7: a wrong norm cannot give the right distance for all of them."""
+
+
+def _offset(rng: np.random.Generator, m: int, tuple_: tuple[int, ...], c: int) -> tuple[np.ndarray, float]:
+    """(m,) offset: c * tuple_ / 128 in random coordinates with random signs, and its exact norm."""
+    out = np.zeros(m)
+    where = rng.choice(m, len(tuple_), replace=False)
+    out[where] = rng.choice([-1.0, 1.0], len(tuple_)) * c * np.array(tuple_) / 128
+    norm = round(np.sqrt(sum(x * x for x in tuple_)))
+    assert norm * norm == sum(x * x for x in tuple_)
+    return out, c * norm / 128
+
+
+def test_novelty_is_the_scaled_distance_to_the_nearest_training_vector():
+    """A known answer. The training vectors are 300 points of the integer lattice {0, 1}^12; a
+    point t + o with |o|_inf < 1/2 has the lattice point t as its nearest (rounding each
+    coordinate), so its nearest-neighbour distance is exactly |o|_2. Held-out distances
+    5, 9, 21, 27, 55 /128 (median d0 = 21/128, mean 23.4/128) and probes 33, 45, 51, 77, 85 /128
+    (median d1 = 51/128): every point at distance d scores (d - d0) / (d1 - d0). All
+    coordinates are multiples of 2^-7 below 2, so the float32 products and sums are exact and
+    only the float64 square root and division round (1e-12 is ample). Distance to the mean,
+    a squared or an L1 distance, or means instead of medians, all fail."""
+    m = 12
+    rng = np.random.default_rng(3)
+    lattice = np.array(list(itertools.product((0.0, 1.0), repeat=m)))
+    train = lattice[rng.choice(len(lattice), 300, replace=False)]
+
+    def at(tuple_, c):
+        o, d = _offset(rng, m, tuple_, c)
+        assert np.abs(o).max() < 0.5  # t stays the nearest lattice point
+        return train[rng.integers(len(train))] + o, d
+
+    held_out = [at(t, c) for t, c in [((3, 4), 1), ((1, 4, 8), 1), ((2, 3, 6), 3), ((1, 2, 2), 9), ((2, 6, 9), 5)]]
+    probes = [at(t, c) for t, c in [((1, 2, 2), 11), ((4, 4, 7), 5), ((8, 9, 12), 3), ((6, 6, 7), 7), ((8, 9, 12), 5)]]
+    d0, d1 = 21 / 128, 51 / 128
+    assert np.median([d for _, d in held_out]) == d0 and np.median([d for _, d in probes]) == d1
+    novelty = FeatureNovelty(train, np.stack([h for h, _ in held_out]), np.stack([h for h, _ in probes]))
+    queries = [at(t, c) for t in PYTHAGOREAN for c in range(1, 64) if c * max(t) < 64]  # d from 3/128 to 99/128
+    assert len(queries) == 93
+    for h, d in queries:
+        assert novelty.score(h) == pytest.approx((d - d0) / (d1 - d0), rel=0, abs=1e-12), (h - np.rint(h), d)
+    assert novelty.score(train[3]) == pytest.approx(-d0 / (d1 - d0), rel=0, abs=1e-12)  # distance 0
+
+
+def test_novelty_of_fresh_samples_is_0_and_1_at_the_medians():
+    """Fresh draws (not the calibration's) from the held-out and the probe distributions score
+    medians 0 and 1 up to sampling error: each side is a difference of two sample medians
+    (the calibration's, of 41 held-out and 26 probe vectors, and the fresh one's, of 401) over
+    the scale d_probe - d_ref. The standard error of a median of n draws is measured by
+    subsampling a pool of 4000 fresh distances; the tolerance is 4 of those errors combined."""
     rng = np.random.default_rng(0)
-    train, held_out = rng.normal(size=(300, 20)), rng.normal(size=(41, 20))
-    probes = rng.normal(size=(9, 20)) + 2.0
-    novelty = FeatureNovelty(train, held_out, probes)
-    assert np.median([novelty.score(h) for h in held_out]) == pytest.approx(0.0, abs=1e-5)
-    assert np.median([novelty.score(p) for p in probes]) == pytest.approx(1.0, abs=1e-5)
-    assert novelty.score(train[3]) < 0.0  # a training vector itself: distance 0
+    m, n_train, n_held, n_probe, n_fresh = 20, 300, 41, 26, 401
+    train = rng.normal(size=(n_train, m))
+
+    def held_like(n):
+        return rng.normal(size=(n, m))
+
+    def probe_like(n):
+        return rng.normal(size=(n, m)) + 2.0
+
+    novelty = FeatureNovelty(train, held_like(n_held), probe_like(n_probe))
+    scale = novelty.probe - novelty.ref
+    for draw, n_cal, expected in ((held_like, n_held, 0.0), (probe_like, n_probe, 1.0)):
+        pool = novelty.distance(draw(4000))
+
+        def median_se(n):
+            return np.std([np.median(rng.choice(pool, n, replace=False)) for _ in range(400)])
+
+        tol = 4 * np.hypot(median_se(n_cal), median_se(n_fresh)) / scale
+        assert tol < 0.25  # the check is not vacuous: 0 and 1 are told apart
+        fresh = draw(n_fresh)
+        median = np.median([novelty.score(h) for h in fresh])
+        assert median == pytest.approx(expected, abs=tol), (median, tol)
 
 
 def test_a_jump_is_measured_per_world_axis():

@@ -6,7 +6,12 @@ per frame and the skin scales about the origin, so every logged value can be pre
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -246,20 +251,98 @@ def test_misuse_raises(tmp_path: Path) -> None:
     assert (tmp_path / "x.rrd").is_file()
 
 
-def test_connect_mode_streams_to_grpc_server() -> None:
-    # A real in-process gRPC sink stands in for the viewer (no display here).
+SERVER_START_S = 20.0
+"""Bound on the Rerun CLI's start (measured: ~0.1 s) and on every other wait of the connect test, s."""
+
+
+def _free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    sink = rr.RecordingStream("relay")
-    url = sink.serve_grpc(grpc_port=port)
+        return probe.getsockname()[1]
+
+
+def _wait_until(condition, what: str, server: subprocess.Popen, timeout_s: float = SERVER_START_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if server.poll() is not None:
+            raise AssertionError(f"the Rerun server exited ({server.returncode}) before {what}: "
+                                 f"{server.communicate()[0][-2000:]}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def _listening(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+        return True
+    except OSError:
+        return False
+
+
+def _read_streamed_rrd(path: Path) -> ReadBack:
+    """A .rrd written by `rerun --save` as the log stream arrives: it has no footer, so it is
+    read as a stream of chunks (RrdReader.store() needs the footer), which Rerun warns about."""
+    with pytest.warns(rr.error_utils.RerunWarning, match="no footer"):
+        reader = rr.chunk.RrdReader(path)
+    recordings = reader.recordings()
+    assert len(recordings) == 1, f"the server received {len(recordings)} recordings"
+    static: dict[str, list[pa.RecordBatch]] = {}
+    temporal: dict[str, list[pa.RecordBatch]] = {}
+    for chunk in reader.stream(store=recordings[0]):
+        target = static if chunk.is_static else temporal
+        target.setdefault(chunk.entity_path.lstrip("/"), []).append(chunk.to_record_batch())
+    return ReadBack(static, temporal, recordings[0].application_id, len(reader.blueprints()))
+
+
+def test_connect_mode_streams_to_grpc_server(tmp_path: Path) -> None:
+    """A real Rerun gRPC server (the venv's Rerun CLI, on loopback) stands in for the viewer and
+    saves what it receives (`rerun --save`); that file holds the logged run."""
+    port = _free_port()
+    received = tmp_path / "received.rrd"
+    cli = Path(sys.executable).with_name("rerun")
+    # The CLI's analytics config and state go to tmp_path, not the user's home.
+    env = {**os.environ, **{k: str(tmp_path) for k in ("HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME")}}
+    server = subprocess.Popen([str(cli), "--port", str(port), "--bind", "127.0.0.1", "--save", str(received)],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     state = synthetic_state(0.0, _base_meshes())
     try:
-        with RunRecorder(run_name="live", mode="connect", connect_url=url) as recorder:
+        _wait_until(lambda: _listening(port), "it listened", server)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        with RunRecorder(run_name="live", mode="connect", connect_url=url, properties=PROPERTIES) as recorder:
             recorder.log_scene(state)
             recorder.log_state(0, state)
+        # close() flushed to the server; it writes as messages arrive: wait for the file to settle.
+        sizes = [-1]
+
+        def settled() -> bool:
+            sizes.append(received.stat().st_size if received.exists() else -1)
+            return len(sizes) > 5 and sizes[-1] > 1000 and len(set(sizes[-5:])) == 1
+
+        _wait_until(settled, "the received stream to settle", server)
     finally:
-        sink.disconnect()
+        server.send_signal(signal.SIGINT)  # the CLI's documented stop ("Abort with Ctrl-C")
+        try:
+            server.communicate(timeout=SERVER_START_S)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.communicate()
+            raise
+    back = _read_streamed_rrd(received)
+    assert back.application_id == "twin" and back.n_blueprints == 1
+    assert back.static_cell("__properties", "RecordingInfo:name").as_py() == ["live"]
+    for key, value in PROPERTIES.items():
+        assert back.static_cell("__properties/scenario", key).as_py() == [value]
+    assert {f"world/phantom/{name}" for name in ORGANS} | {"world/tumor/center", "world/markers",
+                                                           "plots/phase"} <= back.paths()
+    skin = back.per_frame("world/phantom/skin", "Mesh3D:vertex_positions")
+    assert sorted(skin) == [0]
+    np.testing.assert_allclose(_vec3(skin[0]), state.skin.vertices_m, rtol=0.0, atol=POSITION_ATOL_M)
+    center = back.per_frame("world/tumor/center", "Points3D:positions")
+    np.testing.assert_allclose(_vec3(center[0]), state.tumor_center_m[None], rtol=0.0, atol=POSITION_ATOL_M)
+    np.testing.assert_array_equal(_vec3(back.static_cell("world/phantom/tumor", "Mesh3D:triangle_indices")),
+                                  state.organs["tumor"].faces)
+    assert back.per_frame("plots/drivers/abdomen", "Scalars:scalars")[0].as_py() == [state.driver_abdomen]
 
 
 def test_runs_open_on_a_blueprint_with_the_views_of_their_sensors(tmp_path):

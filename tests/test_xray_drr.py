@@ -310,19 +310,33 @@ def test_rendering_is_deterministic_and_independent_of_threads(real):
 
 
 def test_zero_contrast_tumor_is_invisible_and_flagged(phantom, real):
+    """At contrast 0 the tumor's mu is its lung's, so its faces weigh mu_tumor - mu_lung = 0 and
+    add exactly 0.0 to every crossing: the render equals, bit for bit, the render of the same
+    state with the tumor mesh removed (render_clean needs no tumor mesh: it finds the tumor's
+    lung from tumor_center_m). Its mask is still known, and the pair says it is invisible."""
     _, state, clean = real
     pair = XrayPair(XrayConfig(), 0.0, phantom.bed())
     invisible = pair.render_clean(state)
     without = {k: v for k, v in state.organs.items() if k != "tumor"}
     no_tumor = XrayPair(XrayConfig(), 0.0, phantom.bed()).render_clean(
-        PhantomState(**{**state.__dict__, "organs": {**without, "tumor": state.organs["tumor"]}}))
-    assert np.array_equal(invisible.line_integrals, no_tumor.line_integrals)
+        PhantomState(**{**state.__dict__, "organs": without}))
+    assert not no_tumor.tumor_path_m.any()  # the tumor really is absent from that scene
+    assert np.array_equal(invisible.line_integrals, no_tumor.line_integrals), \
+        f"max |p - p without tumor| = {np.abs(invisible.line_integrals - no_tumor.line_integrals).max():.3g}"
     truth = pair.truth(state, invisible)
     assert truth.tumor_contrast_per_m == 0.0 and truth.tumor_mask.any()
     assert any("zero contrast" in m for m in pair.check(truth))
-    # With contrast the tumor adds (mu_tumor - mu_lung) * path, exactly where its mask is.
-    diff = clean.line_integrals - invisible.line_integrals
+    # With contrast (the phantom's) the tumor adds (mu_tumor - mu_lung) * path, exactly where
+    # its mask is. Each image is a float64 sum stored as float32: two roundings of p < 10
+    # differ from the exact difference by at most 2 * 10 * 2^-24 = 1.2e-6.
+    mu = Attenuation.for_contrast(phantom.scenario.tumor.contrast).mu_per_m
+    excess_per_m = mu["tumor"] - mu[pair.tumor_parent(state)]
+    assert excess_per_m > 10.0  # 0.8 of soft tissue's 20.4/m over lung's 5.0/m
+    diff = clean.line_integrals.astype(np.float64) - invisible.line_integrals
     assert np.all(diff[~truth.tumor_mask] == 0.0)
+    np.testing.assert_allclose(diff, excess_per_m * clean.tumor_path_m.astype(np.float64), rtol=0,
+                               atol=2 * 10 * 2.0**-24)
+    assert diff.max() > 0.1  # the tumor is 2 cm or more thick at its center: visible with contrast
 
 
 def test_detector_too_small_for_the_tumor_is_flagged(real):
