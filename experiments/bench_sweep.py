@@ -5,8 +5,8 @@ scratch into a temporary folder with the process executor at 1 and 2 workers, an
 (needs twin[ray]), with Ray tasks at 2 workers, timing Ray's local start apart. Each result:
 wall_s of the whole sweep (pool start included), points_per_min, s_per_point (mean wall time
 of one point inside its worker) and speedup against 1 worker (the same-run yardstick on a
-noisy machine). Writes experiments/results/bench_sweep.json with the machine
-(twin.run.machine()) and the git revision.
+noisy machine). Writes experiments/results/bench_sweep.json with its provenance
+(twin.provenance: revision, clean tree, packages, machine).
 
 Run: `python experiments/bench_sweep.py [--sweep FILE] [--ray] [--out JSON]`.
 """
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -27,16 +26,8 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from twin.run import machine  # noqa: E402
+from twin.provenance import provenance  # noqa: E402
 from twin.sweep import load_sweep, run_sweep  # noqa: E402
-
-
-def git_revision() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def measure(sweep_path: Path, executor: str, workers: int) -> dict:
@@ -77,7 +68,7 @@ def main() -> None:
         runs.append(measure(args.sweep, "ray", 2))
     for run in runs:
         run["speedup_vs_1_worker"] = runs[0]["wall_s"] / run["wall_s"]
-    result.update({"machine": machine(), "git_revision": git_revision()})
+    result["provenance"] = provenance()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     for run in runs:

@@ -1,8 +1,10 @@
 """The README picture: the phantom at end-inhale (organs inside a cut-open skin) and the
-ground-truth tumor path of the hysteresis scenario. Writes assets/figures/phantom.png."""
+ground-truth tumor path of the hysteresis scenario. Writes experiments/results/figures/phantom.png
+and, beside it, phantom.json with its provenance (twin.provenance)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +16,7 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from twin.config import load_scenario  # noqa: E402
 from twin.phantom import Phantom  # noqa: E402
+from twin.provenance import provenance  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 COLORS = {"skin": (0.95, 0.75, 0.65, 0.10), "lung_left": (0.6, 0.75, 0.95, 0.35), "lung_right": (0.6, 0.75, 0.95, 0.35),
@@ -49,8 +52,11 @@ def main() -> None:
     ax2.legend()
     ax2.set_aspect("equal")
     fig.tight_layout()
-    out = ROOT / "assets" / "figures" / "phantom.png"
+    out = ROOT / "experiments" / "results" / "figures" / "phantom.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
+    out.with_suffix(".json").write_text(json.dumps({"figure": out.name, "scenario": "scenes/hysteresis.toml",
+                                                    "provenance": provenance()}, indent=2) + "\n")
     print(out)
 
 

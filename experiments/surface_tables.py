@@ -36,7 +36,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from twin.config import load_scenario  # noqa: E402
-from twin.run import machine, run_scenario  # noqa: E402
+from twin.provenance import provenance, revision_label
+from twin.run import run_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = {"P1": "regular", "P2": "irregular", "P3": "hysteresis"}
@@ -78,12 +79,14 @@ def tables(results: dict[str, dict], out: Path) -> str:
     t3 = [[p] + [r["metrics"]["surface"].get(k) for k in keys] for p, r in results.items()]
     write_csv(out / "table3.csv", ["phantom"] + keys, t3)
 
+    prov = provenance()
     lines = ["# Surface paper Tables 1-3 on the twin", ""]
     first = next(iter(results.values()))["metrics"]
     lines += [f"Scenarios: " + ", ".join(f"{p} = scenes/{SCENES[p]}.toml" for p in results)
               + f"; {first['run']['duration_s']:.0f} s each, fit on the first half, tested on the second; "
               f"surface mode `{first['surface']['mode']}`. Truth: the simulation's tumor center. "
-              f"Machine: {machine()['processor']}, {machine()['cpus']} CPUs.", ""]
+              f"Machine: {prov['machine']['processor']}, {prov['machine']['cpus']} CPUs; "
+              f"git {revision_label(prov)}; `{prov['command']}`.", ""]
     lines += ["## Table 1: |Pearson| of each LLE dimension with tumor SI", "",
               "| phantom | " + " | ".join(f"{j + 1}" for j in range(len(t1[0]) - 1)) + " | d used |",
               "|---" * len(t1[0]) + "|---|"]
@@ -191,7 +194,7 @@ def main() -> None:
     (args.out / "tables.md").write_text(tables(results, args.out))
     figures(results, args.out)
     summary = {p: r["metrics"]["surface"] for p, r in results.items()}
-    (args.out / "summary.json").write_text(json.dumps({"machine": machine(), "scenes": summary}, indent=2) + "\n")
+    (args.out / "summary.json").write_text(json.dumps({"provenance": provenance(), "scenes": summary}, indent=2) + "\n")
     print((args.out / "tables.md").read_text())
 
 

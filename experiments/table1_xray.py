@@ -35,9 +35,10 @@ Writes OUT/table1.csv (one row per sequence x method: the metrics.json `xray` fi
 pooled ones) and OUT/table1.md (the paper's layout: patients x methods, mean +- std px and the
 total displacement; then per method over all, 256 and 512 sequences: mean +- std px and mm,
 median, p95, failure rate, ms per frame, ms to train; the CPU, the git revision and the
-command). Run folders go to OUT/runs/<frames>f/<sequence>/ (gitignored); a finished folder
-whose scenario.toml is unchanged is reused, so an interrupted table resumes; a sequence that
-fails is recorded with its error and the others go on.
+command; OUT/provenance.json: twin.provenance). Run folders go to OUT/runs/<frames>f/<sequence>/
+(gitignored); a finished folder run from the same resolved scenario at the same clean code
+revision (`cache_key`) is reused, so an interrupted table resumes, and a code change re-runs
+it; a sequence that fails is recorded with its error and the others go on.
 
 Run: `python experiments/table1_xray.py [--frames N] [--workers K] [--patients p01,p06]
 [--patterns regular,irregular_a] [--out DIR]`.
@@ -48,7 +49,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -59,7 +59,7 @@ import numpy as np
 
 from twin.config import Scenario, ScenarioError, load_scenario, scenario_to_toml
 from twin.groundtruth import load_gt
-from twin.run import machine
+from twin.provenance import git_state, provenance, revision_label
 
 ROOT = Path(__file__).resolve().parents[1]
 REGULAR = ROOT / "scenes" / "regular.toml"
@@ -181,6 +181,17 @@ def frame_errors_m(run_dir: Path, method: str) -> tuple[np.ndarray, np.ndarray, 
     return err_m[scored], err_m[estimated], lost[1:], np.where(np.isfinite(err_m), err_m, np.inf)[1:]
 
 
+CACHE_KEY_FILE = "table1_key.json"
+"""In a finished run folder: the scenario and code revision it was run with."""
+
+
+def cache_key(scenario: Scenario) -> dict:
+    """What a run folder must have been made from to be reused: the same resolved scenario and
+    the same clean code revision (a dirty tree gives git_revision None: never reused)."""
+    git = git_state()
+    return {"scenario": scenario_to_toml(scenario), "git_revision": git["git_revision"] if git["git_clean"] else None}
+
+
 def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
     """Run one sequence (or reuse its finished run folder); returns {"sequence", "rows" (one per
     method), "errors_px" and "errors_mm" (method -> (F,) scored-frame errors), "errors_all_px"
@@ -192,13 +203,18 @@ def run_sequence(seq: Sequence, frames: int, runs_dir: Path) -> dict:
     scenario = scenario_for(seq, frames)
     out_dir = runs_dir / f"{frames}f" / seq.name
     started = time.perf_counter()
-    reused = ((out_dir / "status").is_file() and (out_dir / "status").read_text() == "ok\n"
-              and (out_dir / "scenario.toml").read_text() == scenario_to_toml(scenario))
+    key = cache_key(scenario)
+    key_file = out_dir / CACHE_KEY_FILE
+    reused = (key["git_revision"] is not None and (out_dir / "status").is_file()
+              and (out_dir / "status").read_text() == "ok\n"
+              and key_file.is_file() and json.loads(key_file.read_text()) == key)
     result = {"sequence": seq, "rows": [], "errors_px": {}, "errors_mm": {}, "errors_all_px": {}, "lost": {},
               "frame_errors_px": {}, "status": "ok"}
     if not reused:
+        key_file.unlink(missing_ok=True)
         try:
             run_scenario(scenario, out_dir, rerun="none")
+            key_file.write_text(json.dumps(key) + "\n")
         except Exception as error:  # noqa: BLE001 -- a failed sequence is a row, not a lost table
             result["status"] = f"error: {str(error).splitlines()[0] if str(error) else type(error).__name__}"
     result["wall_s"] = time.perf_counter() - started
@@ -290,17 +306,6 @@ def summary(results: list[dict]) -> dict[str, dict[str, dict]]:
             if rs and (g == "all" or len(rs) < len(results))}
 
 
-def _git_revision() -> str:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return rev + ("+uncommitted changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def _pm(mean: float, std: float, failure_rate: float = 0.0) -> str:
     """mean ± std, and the lost share when above 5 % ("—" when no frame was scored)."""
     lost = f" ({failure_rate:.0%} lost)" if failure_rate > 0.05 else ""
@@ -319,7 +324,8 @@ def _num(value: float, digits: int = 2) -> str:
 def markdown(results: list[dict], frames: int, workers: int, command: str) -> str:
     """table1.md: the paper's per-patient layout, then the per-method summary (module docstring)."""
     groups = summary(results)
-    m = machine()
+    prov = provenance()
+    m = prov["machine"]
     px_mm = {r["sequence"].patient.size_px: r["rows"][0]["px_at_isocenter_mm"] for r in results if r["rows"]}
     lines = [
         "# Table 1 of the X-ray paper on the twin",
@@ -336,7 +342,8 @@ def markdown(results: list[dict], frames: int, workers: int, command: str) -> st
         "not flagged (the truth scores the detector; the trackers never see it). ms per frame: mean of the "
         f"sequences' means, on {m['processor']} ({m['cpus']} cpus, {m['node']}), {workers} sequence(s) at a time.",
         "",
-        f"git {_git_revision()}; twin {m['twin']}, python {m['python']}, mujoco {m['mujoco']}; `{command}`",
+        f"git {revision_label(prov)}; twin {m['twin']}, python {m['python']}, "
+        + ", ".join(f"{k} {v}" for k, v in prov["packages"].items() if v) + f"; `{command}`",
         "",
         "## Per patient (the paper's layout): 3D error mean ± std, px (and the share of frames lost, when > 5 %)",
         "",
@@ -423,6 +430,7 @@ def run_table(seqs: list[Sequence], frames: int, out: Path, workers: int = 1, ru
             results = [report(f.result()) for f in futures]
     write_csv(results, out / "table1.csv")
     (out / "table1.md").write_text(markdown(results, frames, workers, command))
+    (out / "provenance.json").write_text(json.dumps(provenance(), indent=2) + "\n")
     return results
 
 

@@ -13,7 +13,8 @@ import mujoco
 import numpy as np
 
 from twin.config import load_scenario, parse_scenario
-from twin.run import machine, simulate
+from twin.provenance import provenance, relative_path, revision_label
+from twin.run import simulate
 
 
 def bench_sim(scenario_path: Path, seconds: float) -> dict:
@@ -47,7 +48,7 @@ def bench_sim(scenario_path: Path, seconds: float) -> dict:
     timestep = sc.phantom.timestep_s
     return {
         "benchmark": "sim",
-        "scenario": str(scenario_path),
+        "scenario": relative_path(scenario_path),
         "simulated_s": seconds,
         "resolution": sc.phantom.resolution,
         "nodes": int(len(phantom.tet.nodes_m)),
@@ -59,7 +60,6 @@ def bench_sim(scenario_path: Path, seconds: float) -> dict:
         "realtime_factor_rerun": seconds / wall_rerun,
         "ms_per_step": wall / (seconds / timestep) * 1e3,
         "reference_bare_mj_step_ms": bare_step_ms,
-        "machine": machine(),
     }
 
 
@@ -146,19 +146,21 @@ def bench_kinect(frames: int = 60) -> dict:
         "reference_numpy_ms": reference_ms,
         "ms_pair_30hz_over_reference": float(np.median(noisy)) / reference_ms,
         "load_average_1min": os.getloadavg()[0],
-        "machine": machine(),
     }
 
 
 def report(result: dict, out: Path | None) -> None:
-    """Print a two-column table and write the JSON (if out is given)."""
+    """Print a two-column table and write the JSON (if out is given) with its provenance
+    (twin.provenance: revision, clean tree, packages, machine, command)."""
+    result = {**result, "provenance": provenance()}
     width = max(len(k) for k in result)
     for key, value in result.items():
-        if key != "machine":
+        if key != "provenance":
             shown = f"{value:.3f}" if isinstance(value, float) else value
             print(f"{key:<{width}}  {shown}")
-    m = result["machine"]
-    print(f"{'machine':<{width}}  {m['node']} ({m['processor']}, {m['cpus']} cpus)")
+    prov = result["provenance"]
+    m = prov["machine"]
+    print(f"{'machine':<{width}}  {m['node']} ({m['processor']}, {m['cpus']} cpus), git {revision_label(prov)}")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2) + "\n")

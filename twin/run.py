@@ -14,7 +14,6 @@ folder's old status and metrics first, so a stale "ok" never stands next to new 
 from __future__ import annotations
 
 import json
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -22,13 +21,12 @@ from datetime import datetime
 from pathlib import Path
 from typing import Literal, NamedTuple, Protocol
 
-import mujoco
 import numpy as np
 
-import twin
 from twin.config import Scenario, flat_parameters, scenario_to_toml
 from twin.groundtruth import SKIN_REGION_CHEST, motion_metrics, save_gt
 from twin.phantom import Phantom, PhantomState
+from twin.provenance import machine
 
 RerunMode = Literal["save", "spawn", "connect", "none"]
 
@@ -46,25 +44,6 @@ class RunResult:
 
 def default_out_dir(scenario: Scenario) -> Path:
     return Path("runs") / f"{scenario.scenario.name}-{datetime.now():%Y%m%d-%H%M%S}"
-
-
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo on Linux), else what platform knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine() -> dict[str, object]:
-    """Where a figure was measured."""
-    import os
-    return {"node": platform.node(), "processor": cpu_model(),
-            "cpus": os.cpu_count(), "python": platform.python_version(), "mujoco": mujoco.__version__,
-            "twin": twin.__version__}
 
 
 class Sampler(Protocol):

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.provenance import relative_path
+
 
 def _reference_ms() -> float:
     x = np.random.default_rng(0).random(2_000_000)
@@ -36,7 +38,6 @@ def _reference_ms() -> float:
 
 def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames: int = 1800) -> dict:
     from twin.config import load_scenario
-    from twin.run import machine
     from twin.phantom import Phantom
     from twin.sensors.calibration import ChessboardPlate, calibrate_rig
     from twin.sensors.kinect import KinectRig
@@ -110,7 +111,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
 
     ms = {name: float(np.mean(v)) for name, v in sorted(timing.items())}
     return {
-        "scenario": str(scenario.source), "frames": frames,
+        "scenario": relative_path(scenario.source) if scenario.source else "defaults", "frames": frames,
         "ms_per_frame_faithful": ms["faithful_total"], "ms_per_frame_fast": ms["fast_total"],
         "ms_per_stage": ms,
         "voxel_iou_fast_vs_faithful": float(np.mean(ious)), "voxel_iou_min": float(np.min(ious)),
@@ -120,5 +121,4 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         "icp_per_frame_vs_once_max_mm": float(np.max(icp_shift_mm)),
         "reference_ms": reference, "reference_ms_after": _reference_ms(),
         "goals": {"ms_per_frame_faithful": 1000.0, "ms_per_frame_fast": 33.0, f"s_lle_fit_{lle_frames}": 5.0},
-        "machine": machine(),
     }

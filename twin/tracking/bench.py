@@ -88,7 +88,6 @@ def speed(size_px: int, n_frames: int, repeats: int) -> dict[str, float]:
 
 def bench_tracking(frames: int = 40, repeats: int = 7, sizes_px: tuple[int, ...] = SIZES_PX) -> dict:
     """The `twin bench tracking` dict (module docstring), with the machine named."""
-    from twin.run import machine
 
     if frames < 3:
         raise TrackingInputError(f"frames = {frames}: need at least 3 (one to train on, the rest timed)")
@@ -103,5 +102,4 @@ def bench_tracking(frames: int = 40, repeats: int = 7, sizes_px: tuple[int, ...]
         result[f"ms_per_frame_3dr_{size_px}_over_reference"] = (
             result[f"ms_per_frame_3dr_{size_px}"] / result["reference_ms"])
     result["load_average_1min"] = os.getloadavg()[0]
-    result["machine"] = machine()
     return result

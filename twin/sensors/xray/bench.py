@@ -18,6 +18,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from twin.provenance import relative_path
 from twin.sensors.xray.config import XrayConfig
 from twin.sensors.xray.drr import render_arrays
 from twin.sensors.xray.pair import XrayPair
@@ -74,7 +75,6 @@ def bench_xray(scenario_path: Path | None = None, frames: int = 20, references: 
     reference times where available."""
     from twin.config import load_scenario, parse_scenario
     from twin.phantom import Phantom
-    from twin.run import machine
 
     scenario = load_scenario(scenario_path) if scenario_path else parse_scenario({})
     duration = frames / 5.0 + 1.0
@@ -82,7 +82,7 @@ def bench_xray(scenario_path: Path | None = None, frames: int = 20, references: 
     phantom = Phantom(scenario, np.random.default_rng(scenario.scenario.seed))
     states = [phantom.state_at(t) for t in np.linspace(0.5, duration - 0.2, frames + 1)]
     contrast = scenario.tumor.contrast
-    result: dict = {"benchmark": "xray", "scenario": str(scenario_path) if scenario_path else "defaults",
+    result: dict = {"benchmark": "xray", "scenario": relative_path(scenario_path) if scenario_path else "defaults",
                     "frames": frames, "faces": int(sum(len(m.faces) for m in states[0].organs.values())) + 12}
     threads = numba.get_num_threads()
     for label, n_threads in (("", threads), ("_1thread", 1)):
@@ -107,5 +107,4 @@ def bench_xray(scenario_path: Path | None = None, frames: int = 20, references: 
     if references:
         result["reference_open3d_ms_per_view_512"] = _open3d_ms_per_view(states[: min(6, len(states))], pair)
         result["reference_plastimatch_ms_per_view_512"] = _plastimatch_ms_per_view(states[0], contrast)
-    result["machine"] = machine()
     return result
