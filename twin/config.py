@@ -194,9 +194,9 @@ class TrackingConfig(Frozen):
     """Largest tumor step between two X-ray frames that training covers, mm (per axis)."""
     optimal_window: bool = False
     """Choose each view's tracking window by self-similarity (section 2.4); off by default:
-    on twin DRRs its score varies by < 10 % over the candidates, so the choice is noise, and
-    it measured 1.62 / 1.52 px (2DR / 3DR) against 0.81 / 0.79 px with the fixed 1.4 x box
-    on the regular 512 px run (twin.tracking.window)."""
+    on twin DRRs its score is nearly flat over the candidates, so the choice is noise, and
+    its windows track worse than the fixed 1.4 x box (twin.tracking.window; history in
+    experiments/results/notes/tracking_window.md)."""
 
     @model_validator(mode="after")
     def _unique(self) -> TrackingConfig:
@@ -211,8 +211,9 @@ class SurfaceConfig(Frozen):
 
     mode: Literal["fast", "faithful"] = "fast"
     """"faithful": every stage of the paper per frame (bilateral, outliers, ICP, segmentation,
-    MLS, boundary, watertight model, Poisson, voxelization; ~2 s per frame here); "fast": the
-    height-field path from the segmented cloud to the same voxels (~30 ms per frame)."""
+    MLS, boundary, watertight model, Poisson, voxelization); "fast": the height-field path
+    from the segmented cloud to the same voxels, meant for the Kinect rate (per-frame times
+    of both: `twin bench surface`, experiments/results/bench_surface.json)."""
     rate_hz: Annotated[float, Field(gt=0.0, le=30.0)] = 30.0
     """Fused frames processed per second (the Kinect rate, 30 Hz, processes every pair)."""
     check_every_s: Annotated[float, Field(ge=0.0, le=600.0)] = 5.0
@@ -228,9 +229,9 @@ class SurfaceConfig(Frozen):
     voxel_mm: Annotated[float, Field(ge=1.0, le=20.0)] = 5.0
     """Voxel edge, mm (the paper: 5 mm)."""
     n_neighbors: Annotated[int, Field(ge=2, le=100)] = 30
-    """LLE neighbours K (the paper gives none). On noisy Kinect voxel models of regular Lujan
-    breathing (20 s, 600 frames, rib-cage share 0.4 varying 20 % per breath) K = 8 / 12 / 20 /
-    30 gave test RMSE 0.67 / 0.53 / 0.46 / 0.43 mm: more neighbours average the binary voxels' noise."""
+    """LLE neighbours K (the paper gives none): more neighbours average the binary voxels'
+    noise; chosen on noisy Kinect voxel models of regular breathing
+    (experiments/results/notes/surface_lle.md)."""
     n_components: Annotated[int, Field(ge=1, le=20)] = 10
     """LLE dimensions computed (the paper's Table 1: 10)."""
     contribution: Annotated[float, Field(gt=0.0, le=1.0)] = 0.75

@@ -110,12 +110,13 @@ M_TO_MM = 1000.0
 EVERY_FRAME_ORGANS = ("skin", "tumor")
 INTERNAL_ORGAN_EVERY = 5
 """Internal organs (lungs, heart, ribs...: ~11k vertices) are logged every 5th GT frame
-(10 Hz at the default 50 Hz), which bounds a recording to ~1.2 MB per simulated second
-instead of ~3.4; the skin and the tumor, which sensors see, are logged every frame."""
+(10 Hz at the default 50 Hz), which bounds a recording's size per simulated second
+(experiments/results/notes/sensors_and_recording.md); the skin and the tumor, which sensors
+see, are logged every frame."""
 
 # Descriptors built once: logging a bare component batch under a prebuilt descriptor
-# costs about half of `rr.Mesh3D.from_fields(vertex_positions=...)` (measured 25 vs
-# 48 us per 5000-vertex mesh) and writes the same column.
+# costs less than `rr.Mesh3D.from_fields(vertex_positions=...)` (timing in
+# experiments/results/notes/sensors_and_recording.md) and writes the same column.
 _VERTEX_POSITIONS = rr.Mesh3D.descriptor_vertex_positions()
 _POINT_POSITIONS = rr.Points3D.descriptor_positions()
 

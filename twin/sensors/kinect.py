@@ -281,7 +281,7 @@ SHADING_AMBIENT = 0.35
 PLATE_SUPERSAMPLE = 4
 """Frames showing the plate box-filter 4 x 4 sub-pixel samples of its texture (a camera pixel
 integrates light; point-sampled, the checker corners are found with a bias that costs the
-calibration 0.3 mm instead of 0.1 mm)."""
+calibration accuracy: experiments/results/notes/sensors_and_recording.md)."""
 
 
 @dataclass(frozen=True)

@@ -159,8 +159,8 @@ class Illuminator:
 def transform(M: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N, 3) points mapped by the rigid (4, 4) M, in the points' dtype.
 
-    Written out per column: numpy's (N, 3) @ (3, 3) takes a slow non-BLAS path (about 25x
-    slower for N = 60 000 float32 here).
+    Written out per column: numpy's (N, 3) @ (3, 3) takes a slow non-BLAS path
+    (experiments/results/notes/sensors_and_recording.md).
     """
     M = M.astype(points.dtype, copy=False)
     x, y, z = points[:, 0], points[:, 1], points[:, 2]

@@ -237,8 +237,9 @@ def register_icp(source_m: np.ndarray, target_m: np.ndarray, params: ICPParams =
     """Stage 3, eq. 3: the rigid (4, 4) world-from-world transform that moves the source cloud
     onto the target, point-to-plane ICP (Open3D legacy `registration_icp`; eq. 3 is the
     point-to-point error, point-to-plane converges in fewer iterations on a smooth body
-    surface to the same minimum for exact overlap; the tensor `t.pipelines` ICP is 30x slower
-    here). Starts at the identity: the calibration is already close."""
+    surface to the same minimum for exact overlap; the tensor `t.pipelines` ICP is slower
+    here: experiments/results/notes/surface_front_end.md). Starts at the identity: the
+    calibration is already close."""
     src = _legacy(source_m).voxel_down_sample(params.downsample_m)
     tgt = _legacy(target_m).voxel_down_sample(params.downsample_m)
     if len(src.points) < 10 or len(tgt.points) < 10:
@@ -295,8 +296,8 @@ class MLSParams:
 
     neighbors: int = 40
     """Points in each local fit: on the 3 mm thinned cloud they reach ~11 mm, several times
-    the Kinect's 1-2 mm depth noise (with 24, reaching 8 mm, the local plane of 31 of 12,000
-    points of a noisy sphere cap was tilted by the noise; none with 40)."""
+    the Kinect's 1-2 mm depth noise (with fewer, the noise tilted some local planes:
+    experiments/results/notes/surface_front_end.md)."""
     radius_m: float = 0.015
     """Gaussian weight scale h: w = exp(-d^2 / h^2)."""
 
@@ -368,8 +369,9 @@ def icp_correction(frames: Sequence[DepthFrame], scene: CloudScene, params: Clou
     """Stage 3 for a frame set: (C, 4, 4) corrections that register every unit's cloud onto
     unit 0's (identity for unit 0). As in the paper, ICP runs before segmentation, on the
     whole scene over the couch: the flat couch top pins the rotation about the torso's long
-    axis, which the nearly cylindrical torso alone leaves free (measured: on the segmented
-    torso only, ICP turned unit 1 by 8.8 deg about y from a 0.1 deg calibration)."""
+    axis, which the nearly cylindrical torso alone leaves free (on the segmented torso only,
+    ICP turned unit 1 far off a close calibration:
+    experiments/results/notes/surface_front_end.md)."""
     cloud = fuse(frames, scene, params.denoise)
     p = cloud.points_m + scene.bed_from_world
     near = ((np.abs(p[:, 0]) <= params.segment.half_width_m + 0.1) & (p[:, 2] > -0.05)
@@ -397,7 +399,7 @@ def surface_cloud(frames: Sequence[DepthFrame], scene: CloudScene, params: Cloud
     thoracoabdominal cloud with outward normals. The paper removes outliers before ICP and
     segmentation; here it runs after them: ICP is computed once (`icp_correction`), and on
     the whole scene the couch's points, which segmentation drops anyway, would be most of
-    its cost (70 ms on the segmented, thinned cloud)."""
+    its cost (experiments/results/notes/surface_front_end.md)."""
     cloud = fuse(frames, scene, params.denoise, cam_correction)
     cloud = segment(cloud, scene, params.segment)
     cloud = remove_outliers(thin(cloud, params.downsample_m), params.denoise)

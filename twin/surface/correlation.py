@@ -44,20 +44,19 @@ class CorrelationParams:
     """Eq. 5's settings and the train/test split."""
 
     degree: int = 3
-    """Highest power N of each polynomial (the paper: "preferably 2 or 3"). 3 measured better
-    on the phantom's LLE surrogate (test RMSE 0.24 vs 0.61 mm with hysteresis, 0.77 vs 0.96 mm
-    irregular), the single polynomial no worse."""
+    """Highest power N of each polynomial (the paper: "preferably 2 or 3"); 3 fitted the
+    phantom's LLE surrogate better than 2 (experiments/results/notes/surface_correlation.md)."""
     train_fraction: float = 0.5
     """Share of the sequence, from its start, the model is fitted on (the paper: half)."""
     min_prominence: float = 0.25
     """A peak or valley must stand out by this share of the surrogate's 5-95 % range."""
     hysteresis: float = 0.1
     """Causal detector: a turn is declared once the smoothed slope exceeds this share of its
-    RMS over the training part (test RMSE on the phantom's LLE and volume surrogates: 0.05
-    and 0.1 within 5 % of each other, 0.2 up to 55 % worse; 0.1 keeps a margin against noise)."""
+    RMS over the training part (0.1 keeps a margin against noise; compared values in
+    experiments/results/notes/surface_correlation.md)."""
     smoothing_s: float = 0.1
-    """Causal detector: time constant of the exponential smoothing, s (0.1 s measured best
-    of 0.1, 0.2, 0.4 on the phantom's LLE and volume surrogates and a noisy sine)."""
+    """Causal detector: time constant of the exponential smoothing, s (chosen among 0.1, 0.2
+    and 0.4 s: experiments/results/notes/surface_correlation.md)."""
 
     def __post_init__(self) -> None:
         if self.degree not in (1, 2, 3, 4, 5):

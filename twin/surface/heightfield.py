@@ -39,9 +39,10 @@ class HeightFieldParams:
 def _spikes(height: np.ndarray, spike_m: float) -> np.ndarray:
     """Flying pixels that pass the segmentation stand as spikes over the skin (the faithful
     path's outlier removal drops them): a column far above the median of its 8 neighbours
-    is one (measured: one such column at the rim raised a 10 s run's template box from 0.45
-    to 1.55 million voxels). A column with fewer than 3 seen neighbours (at the rim) has no
-    median to speak of: it is a spike when it stands above the skin's 99th percentile."""
+    is one (a single one at the rim inflates Algorithm 1's template box:
+    experiments/results/notes/surface_front_end.md). A column with fewer than 3 seen
+    neighbours (at the rim) has no median to speak of: it is a spike when it stands above
+    the skin's 99th percentile."""
     padded = np.pad(height, 1, constant_values=np.nan)
     nx, ny = height.shape
     stack = np.sort(np.stack([padded[i:i + nx, j:j + ny] for i in range(3) for j in range(3) if (i, j) != (1, 1)]),
@@ -76,8 +77,9 @@ def _column_heights(points_m: np.ndarray, params: HeightFieldParams) -> tuple[np
     points, and on a steep flank the skin's height above the center rather than that of
     the column's highest point. (Fitting each plane to the 3 x 3 columns around, about the
     faithful path's MLS neighbourhood, changed the regular scene's feature by nothing
-    measurable: test RMSE 0.534 vs 0.538 mm, |r| 0.9932 vs 0.9943, at 1.4x the time.) A flank column whose plane passes its center below its
-    lowest point has its center outside the body."""
+    measurable and took longer: experiments/results/notes/surface_front_end.md.) A flank
+    column whose plane passes its center below its lowest point has its center outside the
+    body."""
     h = params.voxel_m
     ij = np.floor(points_m[:, :2] / h).astype(np.int64)
     lo = ij.min(axis=0) - 2   # an empty margin: the morphology below never meets the array's edge

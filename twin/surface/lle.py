@@ -34,9 +34,9 @@ LLE eigenvalue. In LLE the smallest eigenvalues carry the embedding (lambda_j me
 badly psi_j is reconstructed from the neighbours), so the contribution of dimension j is
 taken as its share of the inverse eigenvalues, c_j = lambda_j^-1 / sum_k lambda_k^-1 over
 the n_components computed (10, as the paper's Table 1), and d is the smallest count whose
-cumulative share reaches `contribution` (0.75). On the phantom's sequences c_1 = 0.78-0.98,
-so d = 1, the paper's own conclusion (Table 1: one dimension with |r| > 0.5). The
-largest-eigengap rule, measured as the alternative, also gives d = 1 there.
+cumulative share reaches `contribution` (0.75). On the phantom's sequences this keeps one
+dimension, the paper's own conclusion (Table 1: one dimension with |r| > 0.5), as the
+largest-eigengap rule does (experiments/results/notes/surface_lle.md).
 
 Orientation: eigenvectors have no sign; each psi_j is turned so that it correlates
 positively with the voxel count (V), so that psi rises on inhalation like V does.
@@ -62,8 +62,8 @@ TieBreak = Literal["time", "index"]
 
 DENSE_EIGEN_MAX = 800
 """Up to this many distinct patterns M is diagonalized densely (LAPACK); above it, its bottom
-eigenpairs come from ARPACK in shift-invert mode on the sparse M (0.2 s instead of 2-3 s at
-1745, eigenvalues equal to 1e-7, eigenvectors to |r| = 1 - 1e-8)."""
+eigenpairs come from ARPACK in shift-invert mode on the sparse M: faster, and its
+eigenpairs agree with LAPACK's (figures: experiments/results/notes/surface_lle.md)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -72,7 +72,8 @@ class LLEParams:
 
     n_neighbors: int = 12
     """K, neighbours per frame. The paper gives none; 12 is Roweis & Saul's choice for their
-    face images (and |r| changed by < 0.03 from 12 to 40 on the phantom)."""
+    face images (on the phantom |r| depends little on K:
+    experiments/results/notes/surface_lle.md)."""
     n_components: int = 10
     """Dimensions computed, psi_1 .. psi_n (the paper's Table 1 computed 10)."""
     reg: float = 1e-3
@@ -363,7 +364,7 @@ class PCAResult:
 
 def fit_pca(vectors: np.ndarray, n_components: int = 10) -> PCAResult:
     """PCA of the occupancy vectors on the varying voxels (scikit-learn; randomized SVD with a
-    fixed seed: deterministic, 1 s instead of 45 s for 1800 x 9000)."""
+    fixed seed: deterministic and fast; timing in experiments/results/notes/surface_lle.md)."""
     from sklearn.decomposition import PCA
 
     t0 = time.perf_counter()

@@ -205,7 +205,8 @@ def _voxelize_columns(scene: o3d.t.geometry.RaycastingScene, shape: tuple[int, i
 def _voxelize_points(scene: o3d.t.geometry.RaycastingScene, shape: tuple[int, int, int], voxel_m: float,
                      faces: np.ndarray) -> np.ndarray:
     """Open3D `RaycastingScene.compute_occupancy` at every voxel center, majority of 3 rays (the
-    reference; 10x slower. With one ray it misjudged 1 voxel of 250,000 on a 200k-face skin)."""
+    reference, slower than `_voxelize_columns`; one ray alone misjudges an occasional voxel:
+    experiments/results/notes/surface_front_end.md)."""
     _require_closed(faces)
     centers = lattice_centers_m(np.zeros(3, np.int64), shape, voxel_m)
     return _occupancy_points(scene, centers, nsamples=3).reshape(shape)

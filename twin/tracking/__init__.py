@@ -25,7 +25,7 @@ Modules follow the paper's stages: `lie` (eq. 3-5), `hog` (section 2.1 features)
 
 On the twin's DRRs the regression trackers are trained on two layers moved independently
 (the tumor by each hypothesis, the anatomy over it by an independent translation), not on
-the whole frame as in the paper's Figure 3: the twin's ribs move ~0.65 as far as its
+the whole frame as in the paper's Figure 3: the twin's ribs move less far than its
 tumor and carry most of the window's gradients (layers.py, regression.py).
 """
 

@@ -26,7 +26,7 @@ flag views whose rays miss each other (rule 2); PHOG flags a best particle farth
 frame-0 HOG template than a window one random-walk step off (its likelihood scale sigma),
 the template tracker an NCC peak below that of a frame-0 window one tumor step off
 (failure.TemplateProbe) (rule 3). They are trained on the whole frame as published: on the
-twin their windows, too, are mostly ribs that move ~0.65 as far as the tumor (layers.py),
+twin their windows, too, are mostly ribs that move less far than the tumor (layers.py),
 which OF and the template follow, in both views alike, so that none of the rules sees it.
 """
 

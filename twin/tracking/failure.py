@@ -26,58 +26,23 @@ images, its own model and the geometry, never the ground truth. The rules:
    patch with itself displaced by `template_probe_mm` (`TemplateProbe`).
 4. A jump (every method): the 3D estimate moves more than `max_jump_mm` along a world
    axis between two frames, twice the largest tumor step the trackers are built for
-   (RegressionParams.max_step_mm 4 mm at 5 Hz); the fastest true step on the twin's short
-   Table 1 sequences is 6.0 mm (p04, irregular_b, 16 mm SI).
+   (RegressionParams.max_step_mm 4 mm at 5 Hz).
 
 Rules 2-4 flag the frame and the tracker goes on (it may come back).
 
-Why these and not the frame-0 appearance. The previous rule compared each frame with
-the tumor's first-frame appearance (NCC with its frame-0 layer below 0.2): over moving
-anatomy a faint or small tumor's patch changes more with the ribs than with a loss, and on
-the short Table 1 (experiments/table1_xray.py --frames 60; 30 sequences, 59 tracked frames
-each) it flagged 30 % (2DR) and 36 % (3DR) of the frames tracked within 2 px, all of p03's
-(2DR/3DR within 0.5-0.7 px). Measured on those sequences, per candidate signal, frames
-within 2 px of the truth ("good") against frames beyond 5 px ("bad"), 3D error at the
-isocenter (the truth only scores the signals; no threshold below was fitted to it):
-
-    2DR ray gap, px:        good p99 3.6, max 7.8 (one frame, p10); bad median 9.9.
-                            Above 5 px: 0.3 % of the good frames, 81 % of the bad ones.
-    OF / template ray gap:  good max 1.7 / 1.5; bad frames above 5 px 0 % / 8 %: both
-                            follow the ribs, which move 0.6-0.8 as far as the tumor, in both
-                            views alike, so the views agree while they lag.
-    2DR / 3DR novelty:      good median 0.18 / 0.06, p99 0.73 / 0.60, max 1.13 / 0.99 (0.3 % /
-                            0 % above 1); bad median 0.74 / 0.67, 19 % / 12 % above 1. The
-                            smooth lag at inhale (p06, p08, p09 at 512 px) raises it, but no
-                            more than well-tracked inhale frames of faint tumors (p03) do. With
-                            the state pushed 12 mm off at frame 20 where the tracker did not
-                            come back (p02, p03) it read 0.5-2.1, median 0.8-2.1 (measured with
-                            64 probes at +-2x the bounds per axis, the same scale as these).
-    old residual ratio      good max 6.9 / 3.8; bad median 0.9-1.8 / 2.2; pushed off 0.5-1.5:
-      (regression.py)       the model reads little motion in anatomy it never saw, so it is
-                            the re-training trigger only, not a loss rule.
-    nearest-neighbour vs    distance to the training mean, PCA residuals (12 or 40 components)
-      other distances       and robust z-scores against the held-out spread (MAD) separate no
-                            better; the z-scores of good frames reach 9-17 at inhale: the held-
-                            out hypotheses share frame 0's noise and anatomy, so their spread
-                            is no scale for a later frame. The probes give the scale instead.
-    PHOG template distance: good max 0.86; 19 % of the bad frames above 1.
-    template NCC peak:      good min 0.92; the displaced probes read 0.54-0.88.
-    3D step, mm:            good max 4.4 (2DR, 3DR), 5.5 (PHOG); 14 PHOG bad frames above 8.
-
-With these rules the short table's false alarms (flagged frames within 2 px, share of
-the frames within 2 px) and misses (unflagged frames beyond 5 px, share of those) are,
-before -> after: 2DR 0.300 -> 0.006 and 0.04 -> 0.19 (of 53 frames); 3DR 0.362 -> 0 and
-0.02 -> 0.88 (of 41); OF 0.32 -> 0 and 0.17 -> 1.0; PHOG 0.28 -> 0 and 0.48 -> 0.79; template
-0.31 -> 0 and 0.77 -> 0.92 (table1.md). On the 900-frame p06 regular run: 2DR 0.44 -> 0.14
-and 0.10 -> 0.08 (of 595 frames beyond 5 px); PHOG, which drifts to 92 px mean and 205 px,
-0.58 -> 0 and 0.07 -> 0.34 (it jumps); 3DR 0.74 -> 0 and 0 -> 1.0 (of 103; up to 12.6 px).
-
-So a tracker that lags the tumor smoothly (the regression trackers at inhale on p06/p08,
-3DR's AP view drifting along x on p08, OF and the template following the ribs) sees
-nothing wrong in its own evidence: those frames count as errors, not losses
+Why these and not the frame-0 appearance: over moving anatomy a faint or small tumor's
+patch changes more with the ribs than with a loss, so a rule comparing each frame with the
+tumor's first-frame appearance flags frames that are tracked well. The signals above are
+what separated frames tracked well from frames far off on the short Table 1
+(experiments/table1_xray.py); their thresholds come from the geometry and the training
+frame, none was fitted to the truth. A tracker that lags the tumor smoothly (the
+regression trackers at inhale, OF and the template following the ribs in both views alike)
+sees nothing wrong in its own evidence: those frames count as errors, not losses
 (table1.md's "px mean, lost frames too" and "misses" show them). What is flagged is a
 tracker whose views disagree, whose window shows what it was never trained on, or that
 jumps.
+
+History and ablations: experiments/results/notes/loss_detection.md.
 """
 
 from __future__ import annotations

@@ -19,16 +19,15 @@ Normalization (`norm`):
   against skimage.
 - "window": the raw cell histograms of a window divided by their joint L2 norm. This is
   what the trackers use: per-cell normalization blows up the noise of the low-contrast
-  cells around a tumor (with it the regression's 3D error doubles, on the benchmark's
-  low-contrast tumor and more on the textured one, experiments/bench_tracking.py,
-  ablation "hog_l2hys_cell"), and
+  cells around a tumor (ablation "hog_l2hys_cell" of experiments/bench_tracking.py), and
   without any normalization the two views of 3DR weigh by their contrast ("hog_none");
-  a whole-window norm only removes the window's global contrast.
+  a whole-window norm only removes the window's global contrast. History of these
+  ablations: experiments/results/notes/regression_training.md.
 - "none": the raw cell histograms.
 
 `hog` is vectorized over a batch of windows (N, h, w) with one `bincount` per chunk of
-~64k pixels (chunks keep the temporaries in cache: 3x faster than one pass); 1200
-windows of 30 x 30 take about 8 ms on the 2-core CI machine.
+~64k pixels (chunks keep the temporaries in cache; timings in
+experiments/results/notes/tracking_performance.md).
 """
 
 from __future__ import annotations
@@ -76,7 +75,7 @@ def cell_histograms(windows: np.ndarray, orientations: int = 8, cell_px: int = 5
     N, h, w = windows.shape
     if h < cell_px or w < cell_px:
         raise ValueError(f"a HOG window must hold at least one {cell_px} x {cell_px} cell, got {h} x {w} px")
-    # Chunks of about 64k pixels keep every temporary in cache (3x faster than one pass).
+    # Chunks of about 64k pixels keep every temporary in cache (faster than one pass).
     chunk = max(1, _CHUNK_PIXELS // (h * w))
     if N > chunk:
         out = np.empty((N, h // cell_px, w // cell_px, orientations))

@@ -5,15 +5,9 @@ anatomy's, I_0 = T + B. The paper's training (section 2.1, Figure 3) warps the w
 by each hypothesis, i.e. it assumes that everything in the window moves with the tumor.
 That holds where the window is filled with texture that moves with the tumor (the
 vessels of a real 4DCT lung); in the twin the lung is homogeneous and the window holds a
-faint tumor (8-10 gray levels) over ribs and chest wall that move about 0.6-0.8 as far
-(1D profile registration of frames 0 and 10 of the regular 512 px run, columns beside the
-tumor; the spine, outside the window, does not move). The anatomy's gradients carry 2.5-4x
-the tumor's around it (measured with the twin run rendered again with tumor contrast 0,
-noise off), so the paper's model reads the anatomy: on the irregular run, a 4 px SI shift
-of the tumor layer alone moves its estimate by 0.1-0.2 px, the same shift of the anatomy
-alone by 2.5-4 px; on the regular run the track follows the tumor at 0.65 of its motion
-(2DR / 3DR 3D error 3.95 / 3.68 px). With no tumor at all (contrast 0) the same model
-follows the anatomy at 0.59 of the tumor's motion.
+faint tumor over ribs and chest wall that move less far than it and whose gradients
+outweigh the tumor's around it, so the paper's model reads the anatomy: it follows the
+tumor at a fraction of its motion, and follows the anatomy even with no tumor in the scene.
 
 `regression.LieRegression` therefore moves the two layers independently in training: the
 tumor layer by the hypothesis, the anatomy by an independent translation (RegressionParams
@@ -25,30 +19,18 @@ not its outline, so the layer is modelled as a radial profile over the ellipse i
 in the box, T(u, v) = f(rho), rho the ellipse-normalized radius, f piecewise linear on the
 knots `KNOTS` (f = 0 beyond the last). f is fitted by least squares on image GRADIENTS
 over the box grown by `REGION` (min over f of |grad(I_0 - f(rho))|^2): the anatomy is a
-sum of bands and edges whose gradients are nearly orthogonal to the radial basis', the
-fit is linear (8 unknowns) and takes ~1 ms. Measured against the exact tumor layer of the
-twin (the run rendered again without the tumor, both without noise), RMS residual over
-the tumor, gray levels, against the tumor's 8-10 peak:
-
-    radial profile, gradient fit (this)      0.5-1.1   spheroid and polytope, both views
-    inpainting the anatomy across the box    2.2-2.5   harmonic, Telea, Navier-Stokes,
-                                                       along the ribs' direction
-    + angular terms cos/sin(1-2 theta)       1.5-2.1   they fit the ribs
-    + star-shaped outline r(theta), order 3-6 0.8-2.1  (Gauss-Newton) idem
-    sqrt(1 - rho^2) (an ellipsoid's chord)   0.25      spheroid only; the polytope fails
-
-and, as tracking error with the default settings (mean 3D, px, 2DR / 3DR): the exact
-layer 0.68 / 0.73 (regular run) and 0.59 / 0.64 (irregular run's polytope), this fit
-0.81 / 0.79 and 0.83 / 0.91; in earlier settings (box-sized window, 2DR) the ellipsoid's
-chord gave 3.9-5.3 on the polytope and inpainting ~2.6 on both runs (the model, trained
-with rib remnants in its "tumor", followed the tumor at 0.7 of its motion in the AP view).
+sum of bands and edges whose gradients are nearly orthogonal to the radial basis', and
+the fit is linear (8 unknowns). Against the exact tumor layer of the twin (the run
+rendered again without the tumor) it came closer than inpainting the anatomy across the
+box, than angular terms or a star-shaped outline (they fit the ribs), and, on the
+polytope, than an ellipsoid's chord profile.
 
 Limits: a textured tumor's texture is not in the radial profile; it stays in the anatomy
-layer, which the model learns to ignore (it tracks the outline). Anatomy
-that is itself radial at the tumor's scale, or brighter than the tumor and crossing its
-centre, leaks into the fit: synthetic blobs of 3-10 gray levels leave 0.5-9 (synthetic.py
-scenes; tests/test_tracking_layers.py), a synthetic rib bar of 1.5x the tumor's contrast
-through its centre 17-23.
+layer, which the model learns to ignore (it tracks the outline). Anatomy that is itself
+radial at the tumor's scale, or brighter than the tumor and crossing its centre, leaks
+into the fit (synthetic.py scenes; tests/test_tracking_layers.py).
+
+History and ablations: experiments/results/notes/tumor_layer.md.
 """
 
 from __future__ import annotations

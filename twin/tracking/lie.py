@@ -45,8 +45,8 @@ def exp(X: np.ndarray) -> np.ndarray:
     Scaling and squaring, batched: X / 2^s has 1-norm <= 1/2 (one s for the whole batch),
     its exponential is the Taylor polynomial of degree 18 (truncation < 1e-22 relative),
     squared s times. Equal to scipy.linalg.expm to round-off, without its per-matrix
-    Python loop (600 hypotheses: ~0.5 ms instead of ~10 ms). The bottom row of an affine
-    result is set exactly to (0, ..., 0, 1).
+    Python loop (timings: experiments/results/notes/tracking_performance.md). The bottom
+    row of an affine result is set exactly to (0, ..., 0, 1).
     """
     X = np.asarray(X, float)
     n = X.shape[-1]

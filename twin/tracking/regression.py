@@ -14,108 +14,47 @@ h_t the features of frame t in the window M_{t-1}.
   each view's window is the projection through P of a planar patch of the cube (see
   `projected_window`), the two views' features are concatenated, d = 12.
 
-Why the trainings differ from the paper's Figure 3 (layers.py): on the twin's DRRs the
-window holds a faint tumor over ribs that move ~0.65 as far, and a model trained on the
-whole frame warped by each hypothesis reads the ribs: on the regular 512 px run (15 mm SI)
-it followed the tumor at 0.65 of its motion in both views (error = -0.35 x displacement,
-residual 0.2 px: a pure gain, no lag, zero at exhale), 3D error 3.95 px (2DR) / 3.68 px
-(3DR) against 30 px of motion; with the tumor removed from the scene (contrast 0) it still
-"tracked" at 0.59. So by default each hypothesis moves the tumor layer by dM_i and the
-anatomy layer by an independent translation within `anatomy_shift_mm`; tracking (eq. 3)
-is unchanged. `anatomy_shift_mm = (0, 0, 0)` is the paper's training.
+Why the training differs from the paper's Figure 3 (layers.py): on the twin's DRRs the
+window holds a faint tumor over ribs that move less far than it, and a model trained on
+the whole frame warped by each hypothesis reads the ribs and follows the tumor at a
+fraction of its motion. So by default each hypothesis moves the tumor layer by dM_i and
+the anatomy layer by an independent translation within `anatomy_shift_mm`; tracking
+(eq. 3) is unchanged. `anatomy_shift_mm = (0, 0, 0)` is the paper's training. The layered
+training is for the twin's regime (an untextured tumor over anatomy that does not move
+with it); where the window's texture moves with the tumor (a textured tumor, the paper's
+4DCT lungs) the paper's training is the better one: the radial tumor layer leaves the
+texture in the anatomy, which the model learns to ignore. tests/test_tracking_regression.py
+checks both regimes.
 
-Choices where the paper is vague, and what the alternatives measure: mean 3D error, px at
-the isocenter, frames not flagged lost, 2DR / 3DR, mean of 2 trainings, on three twin runs
-(`twin run ... --save-obs`, experiments/bench_tracking.py --run --run-ablations): "reg"
-the regular scene (12 mm spheroid, 15 mm SI, 512 px, 20 s, 30 px of motion), "irr" the
-irregular one (10 mm polytope, 12 mm SI with 15 % period/amplitude variation and drift,
-30 s), "reg256" the regular scene on a 256 px detector (15 px of motion):
-
-                                      reg           irr           reg256
-    defaults below                    0.84 / 0.77   0.89 / 0.95   0.42 / 0.37
-    same, smooth_px 1.0 (*)           0.83 / 0.83   0.97 / 0.95   0.52 / 0.46
-    smooth_px 0 / 2                   1.01 / 1.09   1.32 / 1.17   0.54 / 0.52   (0)
-                                      0.76 / 0.65   0.83 / 1.10   0.33 / 0.32   (2)
-    paper's training (whole frame)    3.83 / 4.15   3.24 / 3.14   1.98 / 2.10
-      same, window = the box          3.51 / 3.52   3.11 / 3.35   1.86 / 1.88
-    anatomy_shift_mm (8, 8, 8)        0.94 / 1.05   1.31 / 1.09   0.58 / 0.51
-    anatomy_shift_mm (3, 4, 3)        0.87 / 1.28   1.58 / 0.92   0.51 / 0.59
-    anatomy_shift_mm (5, 16, 5)       1.08 / 1.01   1.42 / 1.29   0.57 / 0.51
-    max_linear 0.01 (affine)          1.10 / 1.16   0.99 / 12.6   0.53 / 0.75
-    iterations 2                      0.99 / 0.80   0.94 / 0.81   0.52 / 0.42
-    n 1200                            0.91 / 0.74   1.03 / 0.86   0.54 / 0.48
-    intercept                         0.82 / 0.85   0.96 / 0.96   0.51 / 0.46
-    ridge 0.03 / 0.3                  0.85 / 0.85   0.92 / 0.88   0.49 / 0.47   (0.03)
-                                      0.86 / 0.83   1.11 / 1.06   0.54 / 0.46   (0.3)
-    HOG unnormalized                  0.88 / 0.79   0.92 / 0.97   0.51 / 0.44
-    window 1.0 / 1.2 / 1.6 x box      1.13 / 1.39   1.47 / 1.62   0.97 / 0.94   (1.0)
-      (window.py)                     0.91 / 0.96   1.21 / 1.15   0.46 / 0.46   (1.2)
-                                      0.91 / 0.96   0.94 / 0.97   0.49 / 0.46   (1.6)
-    section 2.4 window selection      1.62 / 1.52   1.21 / 2.09   0.54 / 0.46
-
-(*) the rows below it were measured with smooth_px 1.0 and differ from it in one choice
-each; 2DR / 3DR of the paper's training with all the other defaults are in the "paper's
-training" row. Before the twin,
-on the synthetic breathing sequences of experiments/bench_tracking.py (512 px, 3 seeds,
-"uniform" a homogeneous low-contrast tumor, "textured" a textured one, both over STATIC
-anatomy) with the then defaults (paper's training, section 2.4 window, affine 0.01, no
-smoothing), the alternatives measured:
-
-                                         uniform       textured
-    those defaults                       1.00 / 1.30   1.55 / 1.62
-    max_step_mm 2 / 6 (default 4)        2.64 / 1.98   6.89 / 6.47    (2 mm)
-                                         1.69 / 2.06   1.69 / 2.13    (6 mm)
-    max_linear 0.03                      1.26 / 1.35   1.82 / 1.75
-    max_linear 0 (translation only)      1.06 / 1.41   1.46 / 1.67
-    ridge 1e-2 (default 0.1)             1.12 / 1.66   1.76 / 1.74
-    intercept                            1.04 / 1.33   1.54 / 1.62
-    iterations 2                         1.12 / 1.22   1.57 / 1.65
-    n 2000, one sample per pixel         2.29 / 1.74   1.72 / 1.57
-    HOG per-cell L2-Hys (hog.py)         2.06 / 2.19   5.08 / 3.01
-    HOG unnormalized                     1.08 / 1.46   1.71 / 1.77
-    box as window (window.py)            1.67 / 1.82   1.54 / 1.55
-
-The layered training is for the twin's regime (an untextured tumor over anatomy that does
-not move with it). Where the window's texture moves with the tumor (a textured tumor, the
-paper's 4DCT lungs) the paper's training is better: the radial tumor layer leaves the
-texture in the anatomy, which the model learns to ignore. With the defaults above, on the
-synthetic sequences (experiments/bench_tracking.py, 512 px, 3 seeds, 2DR / 3DR; paper's
-training with the same other defaults in brackets): "uniform" 1.08 / 1.10 (1.43 / 1.64),
-"moving_anatomy" (a uniform tumor over anatomy moving 0.6 as far) 1.18 / 1.34 (3.57 /
-3.84), "textured" 2.88 / 3.60 (1.65 / 2.58); on "ribs" (a bar brighter than the tumor
-through its centre) the layer fit fails and no method tracks (2DR, 3DR, OF, PHOG and the
-template all lose it on 34-85 % of the frames). tests/test_tracking_regression.py checks
-both regimes.
-
+Choices where the paper is vague (each compared with its alternatives on twin runs and on
+the synthetic sequences of experiments/bench_tracking.py --run --run-ablations):
 - Hypotheses are drawn uniformly in the Lie algebra (the same as drawing dM and taking its
   log). Translation within +-`max_step_mm` per world axis: the paper bounds the sampling
   by "the maximum translational and rotational motion constraints typical for tumor
-  motion"; 4 mm covers 15 mm SI breathing at 5 Hz (3.1 mm, 5.8 px, peak step on the twin)
-  with a margin. Translation only (`max_linear` 0): the paper's "the motion can be
-  constrained to be translational only"; with the anatomy layer moving independently the
-  nine linear coefficients of 3DR absorb anatomy motion (irr: 12.6 px with 0.01).
+  motion"; 4 mm covers the largest step of 15 mm SI breathing at 5 Hz with a margin.
+  Translation only (`max_linear` 0): the paper's "the motion can be constrained to be
+  translational only"; with the anatomy layer moving independently, the nine linear
+  coefficients of 3DR would absorb anatomy motion.
 - The anatomy layer's translation is uniform within `anatomy_shift_mm` per world axis
   (x left, y superior, z anterior), drawn independently of the tumor's hypothesis: it
   must cover the tumor's displacement relative to the overlying anatomy over the whole
-  sequence (the twin's ribs: ~5 mm SI at 15 mm of tumor motion), not a per-frame step;
-  wider bounds cost accuracy (table). In 2DR the bound is projected into each view with
-  the projection's Jacobian at the tumor.
+  sequence, not a per-frame step; wider bounds cost accuracy. In 2DR the bound is
+  projected into each view with the projection's Jacobian at the tumor.
 - n = 600 (the paper's value, given for 2D) for both models. n > m (section 2.1) is kept by
   sampling each window on a grid of at most (n - 1) / (8 views) HOG cells (`grid_shape`).
-  n = 1200 gains little and doubles the training time.
 - lambda is not given: lambda = `ridge` * trace(X_c^T X_c) / m (X_c: X centred), so that the
-  regularization does not depend on the features' scale; ridge 1e-3 made 3DR unstable.
-- No intercept, as eq. 1-3 (an intercept changes nothing measurable).
+  regularization does not depend on the features' scale.
+- No intercept, as eq. 1-3.
 - HOG normalization is not given: whole-window L2 (`hog.py`). Its gradient filter is not
   given either: the image is smoothed with a Gaussian of `smooth_px` first (only under the
-  windows, warp.smoothed_region): the twin's noise (0.6-1.0 gray levels RMS on the 8-bit
-  DRRs) has 1.5-3x more [-1, 0, 1]-gradient energy around the tumor than the tumor's own
-  8-10 gray level rim; a 1 px Gaussian turns that into 4-7x less.
-- One regression step per frame, as eq. 3 (2 steps: 3DR gains 0.04-0.14 px, 2DR loses up
-  to 0.16 on the regular run; twice the tracking time).
+  windows, warp.smoothed_region), because on the twin's 8-bit DRRs the noise has more
+  [-1, 0, 1]-gradient energy around the tumor than the tumor's own faint rim.
+- One regression step per frame, as eq. 3.
 - A window is centred on the projection of the known 3D centre; its size is 1.4 times the
   tumor's box (window.py): the tumor's whole outline is in it, which the layered training
   needs.
+
+History and ablations: experiments/results/notes/regression_training.md.
 """
 
 from __future__ import annotations
@@ -278,7 +217,7 @@ class WindowFeatures:
 
 def _blas_controller():
     """threadpoolctl's view of the loaded BLAS libraries (numpy's and scipy's), made once
-    at import (3 ms) so that it is not charged to the first training; None without it."""
+    at import so that its cost is not charged to the first training; None without it."""
     try:
         from threadpoolctl import ThreadpoolController
     except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
@@ -292,8 +231,8 @@ _BLAS = _blas_controller()
 def _one_blas_thread():
     """Context limiting BLAS to one thread. The fit's Gram matrix and Cholesky factor are
     small (m ~ 600): multi-threaded OpenBLAS gains little on them and, on a loaded machine
-    (or beside OpenCV's own threads), its spinning threads stall for 10-30x the work
-    (measured: 30 ms -> 200-1400 ms on the 2-core CI machine). No-op without threadpoolctl."""
+    (or beside OpenCV's own threads), its spinning threads stall for many times the work
+    (experiments/results/notes/tracking_performance.md). No-op without threadpoolctl."""
     return contextlib.nullcontext() if _BLAS is None else _BLAS.limit(limits=1, user_api="blas")
 
 
@@ -309,7 +248,7 @@ def ridge_fit(X: np.ndarray, Y: np.ndarray, ridge: float, intercept: bool) -> tu
         Xf, Yf = X, Y
     X32 = Xf.astype(np.float32)
     with _one_blas_thread():
-        G = (X32.T @ X32).astype(np.float64)  # float32 Gram: 3x faster; lambda keeps it well conditioned
+        G = (X32.T @ X32).astype(np.float64)  # float32 Gram: faster; lambda keeps it well conditioned
         G[np.diag_indices(m)] += max(lam, 1e-12)
         omega = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G, check_finite=False), Xf.T @ Yf,
                                        check_finite=False)
@@ -371,10 +310,10 @@ class LieRegression:
         """The model's reading of features h (m,) taken in the window it has just moved to:
         the log-motion it would still apply, per coordinate in units of the hypotheses'
         half-width, RMS, over the same RMS of its errors on the held-out training
-        hypotheses. About 0.5 while it tracks (median on the short Table 1), up to 4-7 at
-        well-tracked inhale frames, but only 0.5-1.5 on windows pushed off the tumor (the
-        model reads little motion in anatomy it never saw): the re-training trigger
-        (`retrain_ratio`), not a loss rule (failure.py)."""
+        hypotheses. It is no higher on windows pushed off the tumor than at well-tracked
+        inhale frames (the model reads little motion in anatomy it never saw), so it is the
+        re-training trigger (`retrain_ratio`), not a loss rule (failure.py; figures in
+        experiments/results/notes/loss_detection.md)."""
         z = self.predict(h)[self.active] / self.bounds[self.active]
         return float(np.sqrt(np.mean(z**2))) / self.check_rms
 

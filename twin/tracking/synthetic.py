@@ -14,7 +14,7 @@ every pixel centre, so that motion of any sub-pixel size is rendered exactly.
   Gaussians (vessels, ribs). The line integral of an isotropic 3D Gaussian is a 2D
   Gaussian of the same sigma, scaled by the magnification. The background is static, or
   translated by a fraction of the tumor's displacement (`render_sequence`'s
-  anatomy_fraction: the twin's ribs move ~0.6-0.8 as far as its tumor).
+  anatomy_fraction: the twin's ribs move less far than its tumor, layers.py).
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def render_sequence(pair: XrayPair, scene: BlobScene, centers_m: np.ndarray,
     """(T, 2, H, W) float32 sequence with the tumor at centers_m (T, 3).
 
     anatomy_fraction: the anatomy (background blobs and ribs) moves by this fraction of the
-    tumor's displacement from frame 0 (0: static; the twin's ribs move ~0.6-0.8 as far as a
+    tumor's displacement from frame 0 (0: static; the twin's ribs move less far than a
     lower-lobe tumor, layers.py)."""
     centers = np.asarray(centers_m, float)
     if anatomy_fraction == 0.0:

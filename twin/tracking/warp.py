@@ -13,7 +13,8 @@ A window is given by a 3x3 homography H from object (x, y, 1) to detector pixels
 pixel's corner, so array index (row, col) = (v - 1/2, u - 1/2).
 
 Interpolation is bilinear (cv2.remap with float maps, equal to
-scipy.ndimage.map_coordinates(order=1) to float32 round-off, about 20x faster); samples
+scipy.ndimage.map_coordinates(order=1) to float32 round-off and faster; timings in
+experiments/results/notes/tracking_performance.md); samples
 beyond the image repeat its border pixels (the trackers stop a track whose window leaves
 the detector, `failure.py`). `smoothed_region` Gaussian-smooths only the part of a view
 under a set of windows (the regression's gradient pre-filter, regression.py).
@@ -52,7 +53,7 @@ def sample_windows(image: np.ndarray, homographies: np.ndarray, shape: tuple[int
         H = H[None]
     gh, gw = shape
     grid = _grid32(gh, gw)
-    # Sample coordinates as float32 products (N, 3) @ (3, gh*gw), one per image axis: 3x
+    # Sample coordinates as float32 products (N, 3) @ (3, gh*gw), one per image axis:
     # faster than broadcasting row by row. float32: 3e-5 px resolution at 512 px.
     H32 = H.astype(np.float32)
     map_u = H32[:, 0, :] @ grid
@@ -82,9 +83,9 @@ def smoothed_region(image: np.ndarray, homographies: np.ndarray, sigma_px: float
     Returns (crop, H'): crop (h, w) float32 is the bounding rectangle of all windows'
     corners grown by 4 sigma + 2 px (clipped to the image), smoothed (cv2.GaussianBlur);
     H' (N, 3, 3) are the windows in the crop's pixels, so that sample_windows(crop, H', ...)
-    samples the smoothed image. Smoothing only this rectangle costs ~0.02 ms for one
-    window against ~0.3-0.5 ms for a whole 512 px view. The image border is replicated,
-    as sample_windows does beyond the image.
+    samples the smoothed image. Smoothing only this rectangle costs far less than smoothing
+    the whole view (experiments/results/notes/tracking_performance.md). The image border
+    is replicated, as sample_windows does beyond the image.
     """
     H = np.asarray(homographies, float)
     if H.ndim == 2:

@@ -29,21 +29,17 @@ self-similar anatomy (ribs, stripes) entering a window makes shifted copies alik
 small windows are probed by small shifts: on a textured tumor in such a background the
 indicator peaks at the tumor's size (tests/test_tracking_window.py), as the paper's
 0.9-1.3 optimal ratios. Over a flat background nothing penalizes size and the largest
-candidate wins. With the paper's whole-frame training (the defaults before the twin),
-selecting the window paid on the synthetic benchmark's low-contrast tumor over static
-anatomy (2DR / 3DR 3D error 1.67 / 1.82 px with the box as window, 1.00 / 1.30 with the
-selected one, experiments/bench_tracking.py) and changed nothing on the textured one.
+candidate wins.
 
 On the twin's DRRs the selection is OFF by default (`optimal = False`) and the window is
 `box_scale` = 1.4 times the tumor's box per side (area ratio r = 1.96, inside the paper's
-candidate range). There the indicator is nearly flat (within 10 % over the candidates in
-every view of three runs, largest or noise-picked: 1.5 / 0.8 in the two views of the
-regular run), on the frame and on the tumor layer alike, and the windows it picks cost
-accuracy with the layered training (regression.py): 2DR / 3DR 3D error 1.62 / 1.52 px on
-the regular 512 px run and 1.21 / 2.09 on the irregular one, against 0.83 / 0.83 and
-0.97 / 0.95 with 1.4 x the box (1.13 / 1.39 and 1.47 / 1.62 with the box itself). The
-layered model needs the tumor's whole outline and some anatomy around it in the window;
-the paper's measured optimum (r 0.9-1.3, sides 0.95-1.14 x the box) is for its 4DCT data.
+candidate range). There the indicator is nearly flat over the candidates, on the frame and
+on the tumor layer alike, so its pick is noise, and the windows it picks cost accuracy
+with the layered training (regression.py), which needs the tumor's whole outline and some
+anatomy around it in the window; the paper's measured optimum (r 0.9-1.3, sides 0.95-1.14
+x the box) is for its 4DCT data.
+
+History and ablations: experiments/results/notes/tracking_window.md.
 """
 
 from __future__ import annotations
