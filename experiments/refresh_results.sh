@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Re-make every committed result under experiments/results/ from the checked-out revision.
+# Run it on a clean tree (each file records the revision and whether the tree was clean) and
+# leave the tree alone while it runs; then commit experiments/results/. About 40 minutes on
+# two cores. Usage: bash experiments/refresh_results.sh [python]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+py=${1:-.venv/bin/python}
+twin() { "$py" -c "from twin.cli import app; app()" "$@"; }
+results=experiments/results
+[ -z "$(git status --porcelain --untracked-files=no)" ] || echo "warning: the tree is dirty: these results will say so" >&2
+
+"$py" experiments/default_run.py --out "$results"
+"$py" experiments/readme_figure.py
+twin bench sim --out "$results/bench_sim.json"
+twin bench xray --out "$results/bench_xray.json"
+twin bench kinect --out "$results/bench_kinect.json"
+twin bench tracking --out "$results/bench_tracking.json"
+twin bench surface --out "$results/bench_surface.json"
+"$py" experiments/bench_sweep.py --ray --out "$results/bench_sweep.json"
+"$py" experiments/table1_xray.py --frames 60 --workers 2 --out "$results/table1"
+"$py" experiments/surface_tables.py --seconds 60 --out "$results/surface"
