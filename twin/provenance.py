@@ -46,7 +46,9 @@ def machine() -> dict[str, object]:
 
 
 def git_state(root: Path = ROOT) -> dict[str, object]:
-    """{"git_revision": full sha or None, "git_clean": no tracked file modified (None outside git)}."""
+    """{"git_revision": full sha or None, "git_clean": no tracked file modified (None outside git)}.
+    Result files themselves (experiments/results/) do not count: re-making them one after
+    another must not make the later ones read as dirty."""
     def git(*args: str) -> str | None:
         try:
             done = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=30)
@@ -55,7 +57,7 @@ def git_state(root: Path = ROOT) -> dict[str, object]:
         return done.stdout if done.returncode == 0 else None
 
     revision = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain", "--untracked-files=no")
+    status = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)experiments/results")
     return {"git_revision": revision.strip() if revision else None,
             "git_clean": None if status is None else status.strip() == ""}
 
