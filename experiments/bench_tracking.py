@@ -1,15 +1,15 @@
 """Benchmark of the X-ray trackers (seed 001) on synthetic orthogonal sequences.
 
-A script over twin.tracking.bench (the speed part, also `twin bench tracking`, which writes
+A script over twin.bench.tracking (the speed part, also `twin bench tracking`, which writes
 experiments/results/bench_tracking.json naming the machine). `bench_tracking()` returns a dict:
 
-- speed, per detector size S in (256, 512): twin.tracking.bench.bench_tracking's figures
+- speed, per detector size S in (256, 512): twin.bench.tracking.bench_tracking's figures
   (ms_per_frame_<method>_S, ms_train_2dr_S, ms_train_3dr_S, ms_window_*_S, reference_ms
   and reference_ms_after: a same-process yardstick for comparing noisy machines by ratio).
   The paper: 3DR 30 ms per frame, 2DR 60 ms, training 50 ms, on a 3.4 GHz CPU.
 - accuracy, per scene kind and size: err3d_px_mean / _std / _p95, err2d_px_mean per view,
   failure_rate for every method, and gt_displacement_px; px = detector pixels at the
-  isocenter (the paper's unit). Scene kinds (twin.tracking.bench.SCENES): "textured" (a
+  isocenter (the paper's unit). Scene kinds (twin.bench.tracking.SCENES): "textured" (a
   textured tumor over static anatomy at half its contrast), "uniform" (a homogeneous
   low-contrast tumor, as the twin's spheroid, over faint static anatomy), "ribs" (uniform
   tumor crossing static rib bars: the hard case), "moving_anatomy" (a uniform tumor over
@@ -33,8 +33,8 @@ import json
 
 import numpy as np
 
+from twin.bench.tracking import SCENES, bench_tracking as bench_speed, reference_ms, sequence
 from twin.tracking import METHODS, TrackingParams, run_method
-from twin.tracking.bench import SCENES, bench_tracking as bench_speed, reference_ms, sequence
 
 ABLATIONS = {
     "default": {},

@@ -1,4 +1,4 @@
-"""`twin bench tracking` (twin.tracking.bench): the figures issue 6 asks for, the machine, bad input."""
+"""`twin bench tracking` (twin.bench.tracking): the figures issue 6 asks for, the machine, bad input."""
 
 import json
 

@@ -91,7 +91,7 @@ def bench_xray(
 ) -> None:
     """ms per DRR view at 256^2 and 512^2 and per 512^2 pair, on the deforming phantom."""
     from twin.bench import report
-    from twin.sensors.xray.bench import bench_xray as measure
+    from twin.bench.xray import bench_xray as measure
 
     report(measure(scenario, frames), out)
 
@@ -105,7 +105,7 @@ def bench_tracking(
     """ms per frame and ms to train of 2DR and 3DR (and the baselines' ms per frame) at 256^2 and 512^2."""
     from twin.bench import report
     from twin.tracking import TrackingInputError
-    from twin.tracking.bench import bench_tracking as measure
+    from twin.bench.tracking import bench_tracking as measure
 
     try:
         result = measure(frames, repeats)
@@ -123,7 +123,7 @@ def bench_surface(
 ) -> None:
     """ms per frame of each surface stage, faithful and fast, their voxel IoU, and the LLE fit time."""
     from twin.bench import report
-    from twin.surface.bench import bench_surface as measure
+    from twin.bench.surface import bench_surface as measure
 
     try:
         result = measure(scenario, frames, lle_frames)
