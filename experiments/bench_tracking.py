@@ -33,7 +33,8 @@ import json
 
 import numpy as np
 
-from twin.bench.tracking import SCENES, bench_tracking as bench_speed, reference_ms, sequence
+from twin.bench.report import reference_sort_ms as reference_ms
+from twin.bench.tracking import SCENES, bench_tracking as bench_speed, sequence
 from twin.tracking import METHODS, TrackingParams, run_method
 
 ABLATIONS = {

@@ -67,7 +67,8 @@ def bench_sim(
     seconds: Annotated[float, typer.Option(help="Simulated seconds per measurement.")] = 20.0,
 ) -> None:
     """Real-time factor of the phantom, without and with Rerun saving."""
-    from twin.bench import bench_sim as measure, report
+    from twin.bench.report import report
+    from twin.bench.sim import bench_sim as measure
 
     report(measure(scenario, seconds), out)
 
@@ -78,7 +79,8 @@ def bench_kinect(
     frames: Annotated[int, typer.Option(help="Successive 30 Hz states timed.")] = 60,
 ) -> None:
     """ms per depth+color frame per camera at 512x424, and per Kinect pair (clean and noisy)."""
-    from twin.bench import bench_kinect as measure, report
+    from twin.bench.kinect import bench_kinect as measure
+    from twin.bench.report import report
 
     report(measure(frames), out)
 
@@ -90,7 +92,7 @@ def bench_xray(
     frames: Annotated[int, typer.Option(help="Pairs timed per configuration.")] = 20,
 ) -> None:
     """ms per DRR view at 256^2 and 512^2 and per 512^2 pair, on the deforming phantom."""
-    from twin.bench import report
+    from twin.bench.report import report
     from twin.bench.xray import bench_xray as measure
 
     report(measure(scenario, frames), out)
@@ -103,9 +105,9 @@ def bench_tracking(
     repeats: Annotated[int, typer.Option(help="Trainings timed per regression method and size.")] = 7,
 ) -> None:
     """ms per frame and ms to train of 2DR and 3DR (and the baselines' ms per frame) at 256^2 and 512^2."""
-    from twin.bench import report
-    from twin.tracking import TrackingInputError
+    from twin.bench.report import report
     from twin.bench.tracking import bench_tracking as measure
+    from twin.tracking import TrackingInputError
 
     try:
         result = measure(frames, repeats)
@@ -122,7 +124,7 @@ def bench_surface(
     lle_frames: Annotated[int, typer.Option(help="Frames Algorithm 2 is fitted on (>= 40).")] = 1800,
 ) -> None:
     """ms per frame of each surface stage, faithful and fast, their voxel IoU, and the LLE fit time."""
-    from twin.bench import report
+    from twin.bench.report import report
     from twin.bench.surface import bench_surface as measure
 
     try:

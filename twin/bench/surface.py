@@ -26,14 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.bench.report import reference_sort_once_ms
 from twin.provenance import relative_path
-
-
-def _reference_ms() -> float:
-    x = np.random.default_rng(0).random(2_000_000)
-    started = time.perf_counter()
-    np.sort(x)
-    return (time.perf_counter() - started) * 1e3
 
 
 def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames: int = 1800) -> dict:
@@ -53,7 +47,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     scenario = load_scenario(scenario_path or root / "scenes" / "regular.toml")
     if scenario.surface is None or scenario.kinect is None:
         raise ValueError(f"{scenario_path}: the benchmark needs a scenario with [kinect] and [surface]")
-    reference = _reference_ms()
+    reference = reference_sort_once_ms()
     rng = np.random.default_rng(scenario.scenario.seed)
     phantom = Phantom(scenario, rng.spawn(1)[0])
     rig = KinectRig.from_phantom(scenario.kinect, phantom)
@@ -119,6 +113,6 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         "lle_n_neighbors": lle_params.n_neighbors,
         "icp_ms": float(np.mean(icp_ms)), "icp_per_frame_vs_once_max_deg": float(np.max(icp_rot_deg)),
         "icp_per_frame_vs_once_max_mm": float(np.max(icp_shift_mm)),
-        "reference_ms": reference, "reference_ms_after": _reference_ms(),
+        "reference_ms": reference, "reference_ms_after": reference_sort_once_ms(),
         "goals": {"ms_per_frame_faithful": 1000.0, "ms_per_frame_fast": 33.0, f"s_lle_fit_{lle_frames}": 5.0},
     }

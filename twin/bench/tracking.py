@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from twin.bench.report import reference_sort_ms
 from twin.tracking import METHODS, TrackingParams, make_tracker, run_method
 from twin.tracking import synthetic as syn
 from twin.tracking.sequence import TrackingInputError, check_images
@@ -51,18 +52,6 @@ def sequence(size_px: int, scene_kind: str, n_frames: int, seed: int, noise_gray
     centers = syn.breathing_centers(n_frames)
     images = syn.render_sequence(pair, scene, centers, rng, noise_gray, ANATOMY_FRACTION.get(scene_kind, 0.0))
     return pair, centers, images, syn.initial_tumor(pair, scene, centers[0])
-
-
-def reference_ms(repeats: int = 20) -> float:
-    """Median time to sort 2^20 fixed float32 numbers (single-threaded numpy, no BLAS), ms:
-    a same-process yardstick of the CPU's speed under the current load."""
-    values = np.random.default_rng(0).random(1 << 20, dtype=np.float32)
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        np.sort(values)
-        times.append(time.perf_counter() - started)
-    return float(np.median(times) * 1e3)
 
 
 def speed(size_px: int, n_frames: int, repeats: int) -> dict[str, float]:
@@ -94,10 +83,10 @@ def bench_tracking(frames: int = 40, repeats: int = 7, sizes_px: tuple[int, ...]
     if repeats < 1:
         raise TrackingInputError(f"repeats = {repeats}: need at least 1 training")
     result: dict = {"benchmark": "tracking", "synthetic_frames": frames, "train_repeats": repeats,
-                    "reference_ms": reference_ms()}
+                    "reference_ms": reference_sort_ms()}
     for size_px in sizes_px:
         result.update(speed(size_px, frames, repeats))
-    result["reference_ms_after"] = reference_ms()
+    result["reference_ms_after"] = reference_sort_ms()
     for size_px in sizes_px:
         result[f"ms_per_frame_3dr_{size_px}_over_reference"] = (
             result[f"ms_per_frame_3dr_{size_px}"] / result["reference_ms"])
