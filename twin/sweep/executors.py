@@ -1,0 +1,204 @@
+"""Where a sweep's points run, and what one point's run returns (its outcome).
+
+Executors (a small registry, `EXECUTORS`): `serial` in this process; `process`, a local
+`ProcessPoolExecutor` (spawned workers, each limited to cpus / workers threads); `ray`, plain
+Ray tasks (`ray.init()` honours RAY_ADDRESS: the same command runs on a cluster where twin is
+installed and DIR is shared storage), the optional extra `twin[ray]`. Timing columns
+(`is_timing_column`) differ between runs; every other column is the same for every executor.
+
+Each point runs with `rerun="none"` (no recording; `twin run` a point's scenario.toml to see it).
+A point whose status is not "ok" (a diverging simulation, a pipeline that failed, a crashed
+worker) is a row with status "failed" and its error, and the sweep goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from twin.sweep.fields import SweepError
+
+if TYPE_CHECKING:
+    from twin.config import Scenario
+    from twin.sweep.spec import Point
+
+
+def run_point(scenario: Scenario, point_dir: str, threads: int | None = None) -> dict[str, Any]:
+    """Run one point into its folder (in whatever process the executor chose) and return its
+    outcome: status ("ok" / "failed"), error (the status file's line), metrics (metrics.json,
+    also for a pipeline that failed after the simulation), wall_s. Never raises for a failed
+    run: the sweep goes on."""
+    _worker_setup(threads)
+    from twin.run import run_scenario
+
+    folder = Path(point_dir)
+    started = time.perf_counter()
+    raised = None
+    try:
+        run_scenario(scenario, folder, rerun="none")
+    except Exception as error:  # recorded from the status file; the sweep goes on
+        raised = str(error).splitlines()[0] if str(error) else type(error).__name__
+    wall_s = time.perf_counter() - started
+    return outcome_from_folder(folder, wall_s, raised)
+
+
+def outcome_from_folder(folder: Path, wall_s: float | None = None, raised: str | None = None) -> dict[str, Any]:
+    status_file = folder / "status"
+    status = status_file.read_text().strip() if status_file.is_file() else None
+    metrics_file = folder / "metrics.json"
+    metrics = json.loads(metrics_file.read_text()) if metrics_file.is_file() else None
+    if status == "ok":
+        return {"status": "ok", "error": None, "metrics": metrics, "wall_s": wall_s}
+    error = status.removeprefix("error:").strip() if status else (raised or "run ended without a status")
+    return {"status": "failed", "error": error, "metrics": metrics, "wall_s": wall_s}
+
+
+def _worker_setup(threads: int | None) -> None:
+    if not os.environ.get("DISPLAY"):  # as twin.cli: headless GL through EGL, before any GL import
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if threads is None:
+        return
+    # Workers share the cores: each gets cpus / workers threads (numba's DRR, BLAS), not all.
+    import sys
+
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=threads)
+    if "numba" in sys.modules:
+        import numba
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    else:
+        os.environ["NUMBA_NUM_THREADS"] = str(threads)
+
+
+@dataclass(frozen=True)
+class Task:
+    point: Point
+    point_dir: Path
+    threads: int | None
+
+
+Outcome = dict[str, Any]
+
+
+class Executor(Protocol):
+    """Runs tasks and yields each with its outcome as it finishes (any order)."""
+
+    name: str
+    workers: int
+
+    def map(self, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]: ...
+
+
+def _crashed(error: BaseException) -> Outcome:
+    message = str(error).splitlines()[0] if str(error) else type(error).__name__
+    return {"status": "failed", "error": f"worker died: {message}", "metrics": None, "wall_s": None}
+
+
+class SerialExecutor:
+    name = "serial"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = 1
+
+    def map(self, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]:
+        for task in tasks:
+            yield task, run_point(task.point.scenario, str(task.point_dir), task.threads)
+
+
+class ProcessExecutor:
+    """A local pool of spawned processes (not forked: numba's and EGL's state do not survive a fork)."""
+
+    name = "process"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers or os.cpu_count() or 1
+
+    def map(self, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        if not tasks:
+            return
+        threads = max(1, (os.cpu_count() or 1) // self.workers)
+        pool = ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)),
+                                   mp_context=multiprocessing.get_context("spawn"), initializer=_die_with_parent)
+        try:
+            futures = {pool.submit(run_point, t.point.scenario, str(t.point_dir), threads): t for t in tasks}
+            for future in as_completed(futures):
+                try:
+                    outcome = future.result()
+                except Exception as error:  # the worker process died (BrokenProcessPool): recorded, resumable
+                    outcome = _crashed(error)
+                yield futures[future], outcome
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _die_with_parent() -> None:
+    """A pool worker ends with the sweep (Linux): a killed sweep leaves no orphan still writing
+    into a point folder that the resumed sweep runs again."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+class RayExecutor:
+    """Plain Ray tasks, one CPU each. `ray.init()` honours RAY_ADDRESS; without it a local Ray
+    starts with `workers` CPUs (all, when not given). At most `workers` tasks are in flight."""
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers or 0
+
+    def map(self, tasks: list[Task]) -> Iterator[tuple[Task, Outcome]]:
+        try:
+            import ray
+        except ImportError:
+            raise SweepError("--executor ray needs Ray: pip install 'twin[ray]'") from None
+        if not tasks:
+            return
+        started_here = not ray.is_initialized()
+        if started_here:
+            options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": "warning"}
+            if not os.environ.get("RAY_ADDRESS") and self.workers:
+                options["num_cpus"] = self.workers
+            ray.init(**options)
+        if not self.workers:
+            self.workers = int(ray.cluster_resources().get("CPU", 1))
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_point)
+        try:
+            queue = list(tasks)
+            pending: dict[Any, Task] = {}
+            while queue or pending:
+                while queue and len(pending) < self.workers:
+                    task = queue.pop(0)
+                    pending[remote.remote(task.point.scenario, str(task.point_dir), 1)] = task
+                done, _ = ray.wait(list(pending), num_returns=1)
+                task = pending.pop(done[0])
+                try:
+                    outcome = ray.get(done[0])
+                except Exception as error:  # a worker crash (RayError): recorded, resumable
+                    outcome = _crashed(error)
+                yield task, outcome
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            if started_here:
+                ray.shutdown()
+
+
+EXECUTORS: dict[str, Callable[[int | None], Executor]] = {
+    "serial": SerialExecutor, "process": ProcessExecutor, "ray": RayExecutor}
