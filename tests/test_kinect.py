@@ -11,7 +11,9 @@ import open3d as o3d
 import pytest
 import trimesh
 
+from twin.camera import depth_to_points
 from twin.config import ScenarioError, parse_scenario
+from twin.geometry import look_at
 from twin.phantom import Phantom
 from twin.phantom.state import Mesh, PhantomState
 from twin.sensors import tof_noise
@@ -25,13 +27,11 @@ from twin.sensors.kinect import (
     KinectConfig,
     KinectRig,
     LookAt,
-    depth_to_points,
     frame_times,
-    fuse,
-    look_at,
     schedule,
 )
 from twin.sensors.marker_tracker import marker_mask
+from twin.surface.cloud import CloudScene, DepthFrame, fuse
 
 K = KINECT_V2
 
@@ -94,7 +94,7 @@ def test_intrinsics_are_a_real_kinect_v2():
     # FOV from fx: 2 atan(256 / 365.5) = 70.0 deg, 2 atan(212 / 365.5) = 60.2 deg
     assert K.fov_x_deg == pytest.approx(70.02, abs=0.01)
     assert K.fov_y_deg == pytest.approx(60.23, abs=0.01)
-    assert K.range_m == (0.5, 4.5)
+    assert tof_noise.RANGE_M == (0.5, 4.5)
 
 
 def test_look_at_is_opencv_and_up_is_up():
@@ -162,10 +162,13 @@ def test_clean_points_lie_on_the_true_skin(phantom_rig, state):
         # Exact point-to-triangle distance (float32 points ~1 m from the origin: ~0.1 um rounding).
         distance = skin.compute_distance(o3d.core.Tensor(points[::6].astype(np.float32))).numpy()
         assert np.percentile(distance, 99) * 1000 < 0.5
+    # the surface pipeline's fusion of the pair: one point per valid pixel of either unit
     frames = [phantom_rig.render(state, c) for c in range(phantom_rig.n_cameras)]
-    cloud, colors, cams = fuse(frames, phantom_rig.world_from_cam)
-    assert len(cloud) == len(colors) == len(cams) == sum(int((f.depth_m > 0).sum()) for f in frames)
-    assert set(np.unique(cams)) == {0, 1}
+    scene = CloudScene(world_from_cam=phantom_rig.world_from_cam, K=K.K, bed_from_world=np.zeros(3))
+    cloud = fuse([DepthFrame(f.t_s, f.camera, f.depth_m, f.color) for f in frames], scene)
+    assert len(cloud.points_m) == len(cloud.colors) == len(cloud.camera) == sum(int((f.depth_m > 0).sum())
+                                                                                 for f in frames)
+    assert set(np.unique(cloud.camera)) == {0, 1}
 
 
 def test_the_pair_sees_the_anterior_and_lateral_surface(phantom, phantom_rig, state):

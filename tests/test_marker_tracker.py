@@ -11,6 +11,7 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from twin.config import parse_scenario
+from twin.geometry import kabsch
 from twin.groundtruth import SKIN_REGION_CHEST
 from twin.phantom import Phantom
 from twin.phantom.state import Mesh
@@ -21,7 +22,6 @@ from twin.sensors.marker_tracker import (
     MarkerTrackerConfig,
     cross_calibrate,
     fit_sphere,
-    kabsch,
     marker_placements,
     match_by_shape,
     score_cross_calibration,

@@ -50,6 +50,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from twin.camera import Intrinsics, depth_to_points
 from twin.phantom.state import Mesh, PhantomState
 
 APPLICATION_ID = "twin"
@@ -378,11 +379,11 @@ class RunRecorder:
         path = f"{KINECT_PATH}/{camera}"
         rec.log(f"{path}/image/depth", rr.DepthImage(frame.depth_m, meter=1.0))
         rec.log(f"{path}/image/color", rr.Image(frame.color))
-        rows, cols = np.nonzero(frame.depth_m[::4, ::4] > 0)  # every 4th pixel each way: ~13k points
-        v, u = rows * 4, cols * 4
-        z = frame.depth_m[v, u]
-        points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-        rec.log(f"{path}/points", rr.Points3D(points.astype(np.float32), radii=0.0015, colors=frame.color[v, u]))
+        every_4th = np.zeros(frame.depth_m.shape, bool)
+        every_4th[::4, ::4] = True  # every 4th pixel each way: ~13k points
+        points, vu = depth_to_points(frame.depth_m, Intrinsics.from_matrix(K, frame.depth_m.shape), mask=every_4th)
+        rec.log(f"{path}/points", rr.Points3D(points.astype(np.float32), radii=0.0015,
+                                              colors=frame.color[vu[:, 0], vu[:, 1]]))
 
     def log_xray_estimates(self, method: str, uv_px: np.ndarray, center_m: np.ndarray, lost: np.ndarray,
                            t_s: np.ndarray) -> None:

@@ -28,10 +28,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from twin.sensors.kinect import ALBEDO_RGB, LABEL_PLATE, rotation_error_deg
+from twin.geometry import rotation_error_deg
+from twin.sensors.kinect import ALBEDO_RGB, LABEL_PLATE
 
 if TYPE_CHECKING:
-    from twin.sensors.kinect import Intrinsics, KinectConfig, KinectRig
+    from twin.camera import Intrinsics
+    from twin.sensors.kinect import KinectConfig, KinectRig
 
 CAPTURE_FRAMES = 5
 """Frames per unit in the calibration capture; their corner detections are averaged."""

@@ -17,8 +17,8 @@ texture comes from one extra textured pass in calibration captures only.
 
 Frames, units, conventions (DESIGN.md): cameras are OpenCV (x right, y down, z forward);
 poses are `world_from_cam` (4, 4), m. pyrender cameras look down -z with y up: the
-renderer's camera pose is world_from_cam @ CV_FROM_GL. Pixel (u, v) = (column, row) has
-its center at integer coordinates; u = fx x/z + cx, v = fy y/z + cy. Depth is metric
+renderer's camera pose is world_from_cam @ CV_FROM_GL. Pixels and projection are
+twin.camera's (centers at integers, u = fx x/z + cx, v = fy y/z + cy). Depth is metric
 z-depth along the optical axis, float32, 0 where nothing (or nothing valid) is seen.
 
 The clean frame is the ideal sensor (exact depth, no range limits); `KinectRig.corrupt`
@@ -47,9 +47,12 @@ from typing import TYPE_CHECKING, Annotated, Literal, Protocol
 import numpy as np
 from pydantic import Field, model_validator
 
+from twin.camera import Intrinsics
+from twin.geometry import look_at, transform_points
+from twin.geometry import rotation_error_deg  # noqa: F401  only for twin/bench/surface.py, which imports it from here
 from twin.schema import Frozen, ScenarioError
 from twin.sensors import tof_noise
-from twin.sensors.tof_noise import Illuminator, ToFNoiseConfig, depth_gradients, transform, valid_box
+from twin.sensors.tof_noise import Illuminator, ToFNoiseConfig, depth_gradients, valid_box
 
 if TYPE_CHECKING:  # twin.phantom imports twin.config, which imports this module's configs
     from twin.phantom.state import Mesh, PhantomState
@@ -158,75 +161,11 @@ class KinectConfig(Frozen):
 # --- intrinsics and poses ----------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics, OpenCV convention (pixel centers at integers), no distortion."""
-
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    range_m: tuple[float, float] = tof_noise.RANGE_M
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) float64 camera matrix."""
-        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
-
-    @property
-    def fov_x_deg(self) -> float:
-        """Horizontal field of view from fx, deg: 2 atan(W / 2 fx) = 70.0 for the Kinect v2
-        (Microsoft quotes 70.6 x 60)."""
-        return float(np.degrees(2 * np.arctan(self.width_px / (2 * self.fx_px))))
-
-    @property
-    def fov_y_deg(self) -> float:
-        """Vertical field of view from fy, deg: 60.2 for the Kinect v2."""
-        return float(np.degrees(2 * np.arctan(self.height_px / (2 * self.fy_px))))
-
-    def rays(self) -> np.ndarray:
-        """(H, W, 3) float32 camera-frame rays through each pixel center, z = 1."""
-        u = (np.arange(self.width_px, dtype=np.float64) - self.cx_px) / self.fx_px
-        v = (np.arange(self.height_px, dtype=np.float64) - self.cy_px) / self.fy_px
-        rays = np.empty((self.height_px, self.width_px, 3), dtype=np.float32)
-        rays[..., 0] = u[None, :]
-        rays[..., 1] = v[:, None]
-        rays[..., 2] = 1.0
-        return rays
-
-    def project(self, points_cam: np.ndarray) -> np.ndarray:
-        """(N, 2) pixel coordinates (u, v) of camera-frame points (N, 3)."""
-        z = points_cam[:, 2]
-        return np.stack([self.fx_px * points_cam[:, 0] / z + self.cx_px,
-                         self.fy_px * points_cam[:, 1] / z + self.cy_px], axis=1)
-
-
 KINECT_V2 = Intrinsics(width_px=512, height_px=424, fx_px=365.5, fy_px=365.5, cx_px=254.9, cy_px=205.4)
 """Depth camera of a real Kinect v2 unit (factory intrinsics as read by libfreenect2, rounded)."""
 
 CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 """OpenGL camera axes (x right, y up, looking down -z) in the OpenCV camera frame."""
-
-
-def look_at(eye_m: np.ndarray, target_m: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """(4, 4) world_from_cam of an OpenCV camera at eye_m looking at target_m, `up` upward in the image."""
-    z = np.asarray(target_m, float) - np.asarray(eye_m, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(-np.asarray(up, float), z)   # right = down x forward (x = y x z, y ~ -up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([x, y, z], axis=1)
-    pose[:3, 3] = eye_m
-    return pose
-
-
-def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle of R_a^T R_b, deg."""
-    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 # --- timing ------------------------------------------------------------------------------------
@@ -311,43 +250,6 @@ class TexturedSurface(Protocol):
     faces: np.ndarray       # (F, 3) int
     uv: np.ndarray          # (V, 2) texture coordinates in [0, 1], v up
     texture: np.ndarray     # (h, w, 3) uint8
-
-
-def depth_to_points(depth_m: np.ndarray, intrinsics: Intrinsics = KINECT_V2,
-                    world_from_cam: np.ndarray | None = None,
-                    mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project a depth image: (N, 3) float64 points and (N, 2) int pixel (v, u) indices.
-
-    Points are in the camera frame, or in world if world_from_cam is given (the pipelines
-    pass the ESTIMATED pose from calibration). Only pixels with depth > 0 (and in mask).
-    """
-    keep = depth_m > 0
-    if mask is not None:
-        keep &= mask
-    v, u = np.nonzero(keep)
-    z = depth_m[v, u].astype(np.float64)
-    points = np.stack([(u - intrinsics.cx_px) / intrinsics.fx_px * z,
-                       (v - intrinsics.cy_px) / intrinsics.fy_px * z, z], axis=1)
-    if world_from_cam is not None:
-        points = transform(world_from_cam, points)
-    return points, np.stack([v, u], axis=1)
-
-
-def fuse(frames: Sequence[KinectFrame], world_from_cam: np.ndarray,
-         intrinsics: Intrinsics = KINECT_V2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The frames' points in one world cloud: points (N, 3), colors (N, 3) uint8, camera (N,) int.
-
-    world_from_cam: (C, 4, 4) per camera index (the estimated extrinsics in pipelines).
-    """
-    points, colors, cams = [], [], []
-    for f in frames:
-        p, vu = depth_to_points(f.depth_m, intrinsics, world_from_cam[f.camera])
-        points.append(p)
-        colors.append(f.color[vu[:, 0], vu[:, 1]])
-        cams.append(np.full(len(p), f.camera))
-    if not points:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, int)
-    return np.concatenate(points), np.concatenate(colors), np.concatenate(cams)
 
 
 def incidence(depth_m: np.ndarray, intrinsics: Intrinsics, rays: np.ndarray) -> np.ndarray:
@@ -618,15 +520,13 @@ class KinectRig:
 
         normals = trimesh.Trimesh(skin.vertices_m, skin.faces, process=False).vertex_normals
         cam_from_world = np.linalg.inv(self.world_from_cam[camera])
-        p = transform(cam_from_world, skin.vertices_m)
+        p = transform_points(cam_from_world, skin.vertices_m)
         rotation = np.eye(4)
         rotation[:3, :3] = cam_from_world[:3, :3]
-        n = transform(rotation, np.asarray(normals, float))
-        lo, hi = self.intrinsics.range_m
+        n = transform_points(rotation, np.asarray(normals, float))
+        lo, hi = tof_noise.RANGE_M
         z = p[:, 2]
-        zs = np.where(z > 1e-6, z, 1.0)
-        u = self.intrinsics.fx_px * p[:, 0] / zs + self.intrinsics.cx_px
-        v = self.intrinsics.fy_px * p[:, 1] / zs + self.intrinsics.cy_px
+        u, v = self.intrinsics.project(np.stack([p[:, 0], p[:, 1], np.where(z > 1e-6, z, 1.0)], axis=1)).T
         seen = ((z >= lo) & (z <= hi) & (u >= 0) & (u <= self.intrinsics.width_px - 1)
                 & (v >= 0) & (v <= self.intrinsics.height_px - 1) & (np.einsum("ij,ij->i", n, p) < 0))
         return float(seen.mean())
@@ -640,7 +540,7 @@ class KinectRig:
                     f"kinect.poses[{c}] (eye_mm = {list(pose.eye_mm)}, target_mm = {list(pose.target_mm)}, "
                     f"frame = {pose.frame}) sees no skin: no skin point faces it within its "
                     f"{self.intrinsics.fov_x_deg:.0f} x {self.intrinsics.fov_y_deg:.0f} deg field of view at "
-                    f"{self.intrinsics.range_m[0]}-{self.intrinsics.range_m[1]} m")
+                    f"{tof_noise.RANGE_M[0]}-{tof_noise.RANGE_M[1]} m")
 
     # -- scene updates
 

@@ -31,9 +31,10 @@ from typing import TYPE_CHECKING, Annotated
 import numpy as np
 from pydantic import Field, model_validator
 
+from twin.camera import depth_to_points
+from twin.geometry import kabsch, rotation_error_deg, transform_points
 from twin.schema import Frozen
-from twin.sensors.kinect import LookAt, depth_to_points, rotation_error_deg
-from twin.sensors.tof_noise import transform
+from twin.sensors.kinect import LookAt
 
 if TYPE_CHECKING:  # twin.phantom imports twin.config, which imports MarkerTrackerConfig
     from twin.phantom.state import Mesh, PhantomState
@@ -207,7 +208,7 @@ class MarkerTracker:
         """Clean sample of marker spheres at given world centers (skin: the occluding body surface)."""
         centers = np.asarray(centers_world_m, float).reshape(-1, 3)
         seen = self.visibility(centers, skin)
-        in_tracker = transform(self.tracker_from_world, centers)
+        in_tracker = transform_points(self.tracker_from_world, centers)
         in_tracker[~seen] = np.nan
         return MarkerSample(t_s=float(t_s), centers_tracker_m=in_tracker, visible=seen)
 
@@ -347,16 +348,6 @@ def cloud_marker_centers(frames: Sequence[KinectFrame], world_from_cam: np.ndarr
 
 
 # --- A = R B + T -------------------------------------------------------------------------------
-
-
-def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid (R, T) minimizing sum |A_i - (R B_i + T)|^2 (Umeyama 1991 without scale). A, B: (N, 3)."""
-    ca, cb = A.mean(axis=0), B.mean(axis=0)
-    H = (B - cb).T @ (A - ca)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, ca - R @ cb
 
 
 def match_by_shape(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
@@ -525,7 +516,7 @@ def score_cross_calibration(cal: CrossCalibration, rig: KinectRig, tracker: Mark
         frames = [rig.corrupt(f, rng, others=[g for g in clean if g.camera != f.camera]) for f in clean] \
             if rig.cfg.noise else clean
         fits = cloud_marker_centers(frames, world_from_cam_est, rig, state.marker_radius_m)
-        truth = transform(tracker.tracker_from_world, state.marker_centers_m)
+        truth = transform_points(tracker.tracker_from_world, state.marker_centers_m)
         sample = tracker.capture(state, rng).centers_tracker_m
         if not cal.ok:
             missing += n_markers

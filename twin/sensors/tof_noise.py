@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twin.geometry import transform_points
 from twin.schema import Frozen
 
 # --- configuration ---------------------------------------------------------------------------
@@ -156,19 +157,6 @@ class Illuminator:
     """(H, W) float32 clean z-depth of that unit, 0 where nothing."""
 
 
-def transform(M: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(N, 3) points mapped by the rigid (4, 4) M, in the points' dtype.
-
-    Written out per column: numpy's (N, 3) @ (3, 3) takes a slow non-BLAS path
-    (experiments/results/notes/sensors_and_recording.md).
-    """
-    M = M.astype(points.dtype, copy=False)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    return np.stack([M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
-                     M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
-                     M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3]], axis=1)
-
-
 def depth_gradients(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """dz/du, dz/dv (float32, same shape) of a depth image.
 
@@ -276,7 +264,7 @@ def overlap_mask(depth_m: np.ndarray, rays: np.ndarray, world_from_cam: np.ndarr
     for other in others:
         # other_from_this = other_from_world @ world_from_this
         M = (np.linalg.inv(other.world_from_cam) @ world_from_cam).astype(np.float32)
-        q = transform(M, p_cam)
+        q = transform_points(M, p_cam)
         zq = q[:, 2]
         front = zq > 1e-3
         inv = np.where(front, 1.0 / np.where(front, zq, 1.0), 0.0).astype(np.float32)

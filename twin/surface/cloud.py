@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from twin.sensors.kinect import Intrinsics, depth_to_points
+from twin.camera import Intrinsics, depth_to_points
 from twin.surface.voxel import SurfaceInputError
 
 
@@ -139,12 +139,6 @@ def frame_set_time_s(frames: Sequence[DepthFrame]) -> float:
     return float(np.mean([f.t_s for f in frames]))
 
 
-def intrinsics_of(K: np.ndarray, shape: tuple[int, int]) -> Intrinsics:
-    """The Kinect's Intrinsics from a (3, 3) camera matrix and an (H, W) image shape."""
-    return Intrinsics(width_px=int(shape[1]), height_px=int(shape[0]), fx_px=float(K[0, 0]), fy_px=float(K[1, 1]),
-                      cx_px=float(K[0, 2]), cy_px=float(K[1, 2]))
-
-
 # --- stage 2: denoising ----------------------------------------------------------------------
 
 @dataclass(frozen=True, kw_only=True)
@@ -203,7 +197,8 @@ def fuse(frames: Sequence[DepthFrame], scene: CloudScene, params: DenoiseParams 
         pose = scene.world_from_cam[f.camera]
         if cam_correction is not None:
             pose = cam_correction[f.camera] @ pose
-        p, vu = depth_to_points(bilateral_depth(f.depth_m, params), intrinsics_of(scene.K, f.depth_m.shape), pose)
+        intrinsics = Intrinsics.from_matrix(scene.K, f.depth_m.shape)
+        p, vu = depth_to_points(bilateral_depth(f.depth_m, params), intrinsics, pose)
         points.append(p)
         colors.append(f.color[vu[:, 0], vu[:, 1]])
         cams.append(np.full(len(p), f.camera))
