@@ -3,9 +3,10 @@ from pathlib import Path
 
 import pytest
 
-# Headless rendering goes through EGL (Mesa on the CPU); set before any GL import.
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from twin.headless import use_egl
+
+# Tests render through EGL (Mesa on the CPU) even where there is a display; before any GL import.
+use_egl()
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # Each xdist worker has a core: no BLAS, OpenMP (Open3D) or llvmpipe (Mesa's renderer)
     # thread pools fighting over both. numba keeps its threads (tests compare 1 against many).

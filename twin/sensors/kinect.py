@@ -5,9 +5,10 @@ on both sides of the bed, each at 30 Hz with its own clock (offset and jitter: t
 paper's cameras run on two computers and are synchronized only approximately). Each
 frame is rendered from the PhantomState at that frame's own timestamp.
 
-Rendering: pyrender offscreen (EGL when there is no DISPLAY; set PYOPENGL_PLATFORM before
-importing to choose), one renderer for the whole rig, created once. Per frame only
-the skin's vertex buffer is rewritten and the marker spheres moved. One segmentation
+Rendering: pyrender offscreen (EGL when there is no DISPLAY, chosen by twin.headless at
+`import twin`; set PYOPENGL_PLATFORM before importing twin to choose another), one
+renderer for the whole rig, created once. Per frame only the skin's vertex buffer is
+rewritten and the marker spheres moved. One segmentation
 pass per frame gives the exact z-depth at each pixel center (multisampling is off in
 pyrender's segmentation pass; its colour pass would report the depth of an MSAA
 sub-sample, 0.375 px off the pixel center) and the label of what each pixel sees. The
@@ -38,7 +39,6 @@ Use in a run (the phantom's time only moves forward, so sensors are rendered in 
 from __future__ import annotations
 
 import functools
-import os
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -56,10 +56,6 @@ from twin.sensors.tof_noise import Illuminator, ToFNoiseConfig, depth_gradients,
 
 if TYPE_CHECKING:  # twin.phantom imports twin.config, which imports this module's configs
     from twin.phantom.state import Mesh, PhantomState
-
-if not os.environ.get("DISPLAY"):
-    # headless: render through EGL (Mesa on the CPU, or the GPU's driver); before any GL import
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 # --- configuration (scenario table [kinect]) ----------------------------------------------------
 
