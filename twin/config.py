@@ -18,8 +18,9 @@ from twin.schema import Frozen, ScenarioError, read_toml
 from twin.sensors.kinect import KinectConfig  # noqa: E402
 from twin.sensors.marker_tracker import MarkerTrackerConfig  # noqa: E402
 from twin.sensors.xray.config import XrayConfig  # noqa: E402
+from twin.tracking.config import TrackingConfig  # noqa: E402
 
-__all__ = ["KinectConfig", "Scenario", "ScenarioError", "XrayConfig", "load_scenario", "parse_scenario"]
+__all__ = ["KinectConfig", "Scenario", "ScenarioError", "TrackingConfig", "XrayConfig", "load_scenario", "parse_scenario"]
 
 
 class ScenarioMeta(Frozen):
@@ -175,34 +176,6 @@ class MarkersConfig(MarkerTrackerConfig):
     """Skin landmarks that carry a marker sphere."""
     diameter_mm: Annotated[float, Field(gt=0.0, le=30.0)] = 11.5
     """Marker sphere diameter, mm (NDI passive spheres: 11.5 mm)."""
-
-
-TrackingMethod = Literal["2dr", "3dr", "of", "phog", "template"]
-
-
-class TrackingConfig(Frozen):
-    """X-ray tumor tracking (the X-ray paper's 2DR and 3DR, and its baselines) on the run's
-    X-ray pair; needs an [xray] table. The tumor's position in the first pair is given to
-    the trackers, as the paper assumes (section 2.1)."""
-
-    methods: Annotated[list[TrackingMethod], Field(min_length=1, max_length=5)] = ["2dr", "3dr"]
-    """Trackers to run: 2dr, 3dr (the paper's), of (optical flow), phog (HOG particle
-    filter), template (normalized cross-correlation)."""
-    n_hypotheses: Annotated[int, Field(ge=50, le=5000)] = 600
-    """Random affine motions the regression is trained on (the paper: n = 600 > feature length)."""
-    max_step_mm: Annotated[float, Field(gt=0.0, le=20.0)] = 4.0
-    """Largest tumor step between two X-ray frames that training covers, mm (per axis)."""
-    optimal_window: bool = False
-    """Choose each view's tracking window by self-similarity (section 2.4); off by default:
-    on twin DRRs its score is nearly flat over the candidates, so the choice is noise, and
-    its windows track worse than the fixed 1.4 x box (twin.tracking.window; history in
-    experiments/results/notes/tracking_window.md)."""
-
-    @model_validator(mode="after")
-    def _unique(self) -> TrackingConfig:
-        if len(set(self.methods)) != len(self.methods):
-            raise ValueError(f"methods = {self.methods} lists a method twice")
-        return self
 
 
 class SurfaceConfig(Frozen):

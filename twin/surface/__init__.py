@@ -113,14 +113,19 @@ class SurfaceParams:
     n_pca: int = 10
     """Principal components of the PCA baseline."""
 
+    @classmethod
+    def from_config(cls, cfg) -> SurfaceParams:
+        """Stages 10-13 settings from the scenario's [surface] table (twin.config.SurfaceConfig)."""
+        return cls(
+            lle=LLEParams(n_neighbors=cfg.n_neighbors, n_components=cfg.n_components,
+                          contribution=cfg.contribution, tie_break=cfg.tie_break),
+            correlation=CorrelationParams(degree=cfg.degree, train_fraction=cfg.train_fraction),
+            lle_fit=cfg.lle_fit)
+
 
 def surface_params(cfg) -> SurfaceParams:
-    """Stages 10-13 settings from the scenario's [surface] table (twin.config.SurfaceConfig)."""
-    return SurfaceParams(
-        lle=LLEParams(n_neighbors=cfg.n_neighbors, n_components=cfg.n_components,
-                      contribution=cfg.contribution, tie_break=cfg.tie_break),
-        correlation=CorrelationParams(degree=cfg.degree, train_fraction=cfg.train_fraction),
-        lle_fit=cfg.lle_fit)
+    """SurfaceParams.from_config (kept for the benches until they move to it)."""
+    return SurfaceParams.from_config(cfg)
 
 
 def front_end_params(cfg, kinect_rate_hz: float):

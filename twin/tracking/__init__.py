@@ -68,6 +68,12 @@ class TrackingParams:
     template: TemplateParams = field(default_factory=TemplateParams)
     """NCC template baseline."""
 
+    @classmethod
+    def from_config(cls, cfg) -> TrackingParams:
+        """From a scenario's [tracking] table (twin.config.TrackingConfig); the rest at defaults."""
+        return cls(regression=RegressionParams(n_hypotheses=cfg.n_hypotheses, max_step_mm=cfg.max_step_mm),
+                   window=WindowParams(optimal=cfg.optimal_window))
+
 
 METHODS: dict[str, Callable[[XrayPair, TrackingParams], Tracker]] = {
     "2dr": lambda pair, p: Regression2DR(pair, p.regression, p.window, p.loss),

@@ -1,0 +1,223 @@
+"""Pipelines in a run: observations in, estimates out, scored into one metrics.json section.
+
+A pipeline is registered with `register_pipeline` (one module plus one registration; the
+runner is never edited). The runner builds every registered pipeline whose `enabled(scenario)`
+holds, lets it `attach` to the sensors before the phantom steps (a causal pipeline subscribes
+to a sensor's frames there and may add samplers of its own, such as a planning channel),
+and after the simulation calls `run`, which returns the estimates.npz arrays and its metrics
+section (scored by twin.scoring against the truth the runner hands it). A pipeline that
+cannot run on this input raises one of its `input_errors`: the run keeps everything else,
+the section holds only the `error`, and the run's status names it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from twin.config import Scenario
+
+if TYPE_CHECKING:
+    from twin.run.runner import Simulation
+
+
+class Pipeline(Protocol):
+    """What the runner needs of a pipeline (see the module docstring)."""
+
+    name: str
+    """Its name in estimates (prefix), status lines and the registry."""
+    section: str
+    """The metrics.json section its scorer writes (merged into a sensor's section of the same name)."""
+    consumes: tuple[str, ...]
+    """Sensors whose observations it reads."""
+    causal: bool
+    """Fed frame by frame during the run (True) or run on the finished observations (False)."""
+    input_errors: tuple[type[Exception], ...]
+    """Errors that mean "this input is not enough": recorded, not raised."""
+
+    def attach(self, sim: Simulation, rng: np.random.Generator) -> list:
+        """Before stepping: subscribe to sensors; returns extra samplers to step with them."""
+
+    def run(self, sim: Simulation, truth: dict[str, np.ndarray], rng: np.random.Generator,
+            recorder) -> tuple[dict[str, np.ndarray], dict]:
+        """After the simulation: (estimates.npz arrays, metrics section)."""
+
+
+PipelineFactory = Callable[[Scenario], "Pipeline | None"]
+
+PIPELINES: dict[str, PipelineFactory] = {}
+"""name -> factory(scenario) -> the pipeline, or None where the scenario does not ask for it.
+In registration order, which is the order pipelines run in."""
+
+
+def register_pipeline(name: str) -> Callable[[PipelineFactory], PipelineFactory]:
+    """Decorator: register `factory(scenario) -> Pipeline | None` under `name`."""
+    def register(factory: PipelineFactory) -> PipelineFactory:
+        if name in PIPELINES:
+            raise ValueError(f"pipeline {name!r} is already registered")
+        PIPELINES[name] = factory
+        return factory
+    return register
+
+
+def unregister_pipeline(name: str) -> None:
+    """Remove a registered pipeline (tests that register toy pipelines)."""
+    PIPELINES.pop(name, None)
+
+
+def pipelines_for(scenario: Scenario) -> list[Pipeline]:
+    """The registered pipelines that this scenario asks for, in registration order."""
+    built = (factory(scenario) for factory in PIPELINES.values())
+    return [p for p in built if p is not None]
+
+
+# -- the X-ray paper's trackers ------------------------------------------------------------
+
+class XrayTrackingPipeline:
+    """[tracking]: the X-ray trackers on the finished X-ray sequence (twin.tracking). The
+    trackers see the images, the geometry and the tumor's true position in the first pair
+    only (the paper's known initial position); twin.scoring compares them with the truth. A
+    method that cannot run is a failure with its one-line reason, not a crash."""
+
+    name, section, consumes, causal, input_errors = "tracking", "xray", ("xray",), False, ()
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+
+    def attach(self, sim: Simulation, rng: np.random.Generator) -> list:
+        return []
+
+    def run(self, sim: Simulation, truth: dict[str, np.ndarray], rng: np.random.Generator,
+            recorder) -> tuple[dict[str, np.ndarray], dict]:
+        from twin.scoring import xray_tracking_metrics
+        from twin.tracking import InitialTumor, TrackingInputError, TrackingParams, XrayPair, run_method
+
+        cfg, xray = self.scenario.tracking, sim.sensors["xray"].arrays()
+        pair = XrayPair(P=xray["P"], source_m=xray["source_m"], image_shape=xray["images"].shape[-2:])
+        init = InitialTumor(center_m=xray["gt_center_m"][0], box_px=xray["gt_box_px"][0])
+        params = TrackingParams.from_config(cfg)
+        T = len(xray["t_s"])
+        estimates: dict[str, np.ndarray] = {"xray_t_s": xray["t_s"]}
+        timing, errors = {}, {}
+        for method, method_rng in zip(cfg.methods, rng.spawn(len(cfg.methods))):
+            try:
+                result = run_method(method, xray["images"], pair, init, params, rng=method_rng)
+                arrays = result.arrays("xray")
+                arrays.pop(f"xray_{method}_ms_per_frame")
+                timing[method] = {"ms_per_frame": float(np.nanmean(result.ms_per_frame[1:])) if T > 1 else None,
+                                  "ms_train": float(result.ms_train)}
+            except TrackingInputError as error:
+                arrays = {f"xray_{method}_center_m": np.full((T, 3), np.nan),
+                          f"xray_{method}_uv_px": np.full((T, 2, 2), np.nan), f"xray_{method}_lost": np.ones(T, bool)}
+                timing[method] = {"ms_per_frame": None, "ms_train": None}
+                errors[method] = str(error)
+            estimates.update(arrays)
+            if recorder is not None:
+                recorder.log_xray_estimates(method, arrays[f"xray_{method}_uv_px"], arrays[f"xray_{method}_center_m"],
+                                            arrays[f"xray_{method}_lost"], xray["t_s"])
+        px_at_iso_m = float(xray["pitch_m"]) * self.scenario.xray.sad_mm / self.scenario.xray.sdd_mm
+        metrics = xray_tracking_metrics(estimates, list(cfg.methods), xray["gt_center_m"], xray["gt_uv_px"],
+                                        px_at_iso_m, timing)
+        for method, message in errors.items():
+            metrics[method]["error"] = message
+        return estimates, metrics
+
+
+@register_pipeline("tracking")
+def _tracking(scenario: Scenario) -> XrayTrackingPipeline | None:
+    return XrayTrackingPipeline(scenario) if scenario.tracking is not None else None
+
+
+# -- the surface paper's surrogate -------------------------------------------------------
+
+class PlanningSampler:
+    """Planning labels for the surface correlation model: the tumor center measured over the
+    training part of the run (a planning 4D image or fluoroscopy with fiducials; the surface
+    paper knew its phantom's tumor motion over the first half), at 30 Hz, with Gaussian noise
+    of `labels_noise_mm` per axis. Nothing after the training part is measured."""
+
+    RATE_HZ = 30.0
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator):
+        cfg = scenario.surface
+        duration = scenario.scenario.duration_s
+        # to the end of the training part, plus a margin for the frames' jitter
+        end = min(duration, cfg.train_fraction * duration + 0.2)
+        self.t_s = np.arange(0.0, end + 1e-9, 1.0 / self.RATE_HZ)
+        self.center_m = np.full((len(self.t_s), 3), np.nan)
+        self._sigma_m, self._rng = cfg.labels_noise_mm / 1000.0, rng
+
+    def take(self, index: int, state) -> None:
+        noise = self._rng.normal(0.0, self._sigma_m, 3) if self._sigma_m > 0 else 0.0
+        self.center_m[index] = state.tumor_center_m + noise
+
+
+class SurfacePipeline:
+    """[surface]: the surface paper's pipeline (twin.surface). Causal front end (stages 1-9)
+    fed with each Kinect frame as it is captured; after the run, stages 10-14 on its voxel
+    models with the planning labels, scored against the exact tumor center."""
+
+    name, section, consumes, causal = "surface", "surface", ("kinect", "markers"), True
+
+    def __init__(self, scenario: Scenario):
+        from twin.surface.voxel import SurfaceInputError
+
+        self.scenario = scenario
+        self.input_errors = (SurfaceInputError,)
+        self.front = None
+        self.planning: PlanningSampler | None = None
+
+    def attach(self, sim: Simulation, rng: np.random.Generator) -> list:
+        from twin.surface import front_end_params
+        from twin.surface.cloud import CloudScene
+        from twin.surface.pipeline import SurfaceFrontEnd
+
+        kinect = sim.sensors["kinect"]
+        scene = CloudScene(world_from_cam=kinect.world_from_cam_est, K=kinect.rig.intrinsics.K,
+                           bed_from_world=sim.bed_from_world)
+        self.front = SurfaceFrontEnd(scene, front_end_params(self.scenario.surface, self.scenario.kinect.rate_hz))
+        kinect.consumers.append(self.front.push)
+        self.planning = PlanningSampler(self.scenario, rng)
+        return [self.planning]
+
+    def finish(self) -> None:
+        self.front.finish()
+
+    def run(self, sim: Simulation, truth: dict[str, np.ndarray], rng: np.random.Generator,
+            recorder) -> tuple[dict[str, np.ndarray], dict]:
+        from twin.scoring import surface_metrics
+        from twin.surface import SurfaceParams
+        from twin.surface.pipeline import estimate_tumor
+        from twin.surface.voxel import SurfaceInputError
+
+        front = self.front
+        if not front.grids:
+            reason = front.failed[0][1] if front.failed else "no Kinect frame set was complete"
+            raise SurfaceInputError(f"no frame gave a voxel model ({len(front.failed)} failed; first: {reason})")
+        markers = sim.sensors.get("markers")
+        marker_obs = markers.arrays() if markers is not None else {}
+        result = estimate_tumor(np.array(front.t_s), front.grids, self.planning.t_s, self.planning.center_m,
+                                SurfaceParams.from_config(self.scenario.surface), marker_obs.get("t_s"),
+                                marker_obs.get("centers_tracker_m"))
+        metrics = surface_metrics(result.arrays, truth["t_s"], truth["tumor_center_m"])
+        timing = front.ms_per_frame()
+        metrics.update({
+            "mode": self.scenario.surface.mode, **result.info,
+            "frames_failed": len(front.failed), "frame_sets_dropped": front.sync.n_dropped,
+            "voxel_iou_fast_vs_faithful": float(np.mean([v for _, v in front.iou_checks])) if front.iou_checks else None,
+            "voxel_iou_checks": len(front.iou_checks),
+            "ms_per_frame_faithful": timing.get("faithful_total"), "ms_per_frame_fast": timing.get("fast_total"),
+            "ms_per_stage": timing,
+        })
+        if front.failed:
+            metrics["first_failure"] = front.failed[0][1]
+        if recorder is not None:
+            recorder.log_surface(result.arrays, front.grids)
+        return result.arrays, metrics
+
+
+@register_pipeline("surface")
+def _surface(scenario: Scenario) -> SurfacePipeline | None:
+    return SurfacePipeline(scenario) if scenario.surface is not None else None

@@ -1,0 +1,233 @@
+"""Sensors in a run: each scenario table that names a sensor gets a sampler, from one registry.
+
+A sampler observes the phantom at its own timestamps (`t_s`, `take`), keeps its
+observations (`log`, `arrays()` for obs/<name>.npz) and writes one metrics.json section
+(`section`, `metrics()`). A sensor is one module under twin/sensors/ plus one entry in
+`SENSORS`: the scenario table that switches it on, the random stream it draws its noise
+from, and the sampler's factory. Streams are indexed, not drawn in order, so that switching
+one sensor on changes no other sensor's draws.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from twin.groundtruth import SKIN_REGION_CHEST
+from twin.phantom import Phantom, PhantomState
+
+
+class Sampler(Protocol):
+    """Anything that observes the phantom at its own timestamps (ground truth, sensors)."""
+
+    t_s: np.ndarray
+    """(T,) sorted timestamps, s."""
+
+    def take(self, index: int, state: PhantomState) -> None:
+        """Observe the state at t_s[index]."""
+
+
+def sample(phantom: Phantom, samplers: list[Sampler], progress_name: str | None = None) -> None:
+    """Step the phantom through the merged timestamps of all samplers, in time order; a
+    timestamp shared by several samplers is one state."""
+    events = sorted((float(t), i, k) for i, sp in enumerate(samplers) for k, t in enumerate(sp.t_s))
+    if progress_name is not None:
+        from tqdm import tqdm
+        events = tqdm(events, desc=progress_name, unit="obs", leave=False)
+    state = None
+    for t, i, k in events:
+        if state is None or state.t_s != t:
+            state = phantom.state_at(t)
+        samplers[i].take(k, state)
+
+
+class StateKeeper:
+    """Keeps the states at a few timestamps (for checks that need them after the run)."""
+
+    def __init__(self, t_s):
+        self.t_s, self.states = np.asarray(t_s, float), []
+
+    def take(self, index: int, state: PhantomState) -> None:
+        self.states.append(state)
+
+
+class XraySampler:
+    """The kV pair at its own frame rate: renders, corrupts, records truth and flags."""
+
+    section = "xray"
+
+    def __init__(self, phantom: Phantom, rng: np.random.Generator, recorder=None, keep_frames: bool = False):
+        from twin.sensors.xray import XrayLog, XrayPair, frame_times
+
+        cfg = phantom.scenario.xray
+        self.pair = XrayPair.for_phantom(cfg, phantom)
+        self.log = XrayLog(self.pair)
+        self.t_s = frame_times(cfg, phantom.scenario.scenario.duration_s)
+        self.flags: list[str] = []
+        self.truth_center_m: list[np.ndarray] = []
+        """The true 3D tumor center at each pair (for scoring; obs/xray.npz `gt_center_m`)."""
+        self._rng, self._recorder = rng, recorder
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {**self.log.arrays(), "gt_center_m": np.array(self.truth_center_m).reshape(-1, 3)}
+
+    def take(self, index: int, state: PhantomState) -> None:
+        frame, truth = self.pair.frame(state, self._rng)
+        self.truth_center_m.append(state.tumor_center_m)
+        if index == 0:
+            self.flags = self.pair.check(truth)
+            if self._recorder is not None:
+                self._recorder.log_xray_geometry(self.pair.views)
+        if self._recorder is not None:
+            self._recorder.log_xray(index, frame, truth)
+        self.log.append(frame, truth)
+
+    def metrics(self) -> dict:
+        return {"frames": len(self.log), "rate_hz": self.pair.cfg.rate_hz, "flags": self.flags}
+
+
+KINECT_RERUN_EVERY = 6
+"""Kinect frames logged to Rerun: every 6th per unit (5 Hz of 30), which bounds the recording
+(a 512x424 depth and color pair is ~1.5 MB); obs/kinect.npz keeps every frame."""
+
+
+class KinectSampler:
+    """The Kinect pair: each unit at its own 30 Hz clock (offset, jitter), calibrated once with
+    the plate before the breathing frames (eq. 1-2); the frames keep the estimated poses. With
+    a marker tracker in the run, the Kinect-NDI cross-calibration too (`link`)."""
+
+    section = "calibration"
+
+    def __init__(self, phantom: Phantom, rng: np.random.Generator, recorder=None, keep_frames: bool = False):
+        from twin.sensors.calibration import ChessboardPlate, calibrate_rig
+        from twin.sensors.kinect import KinectLog, KinectRig, frame_times
+
+        cfg = phantom.scenario.kinect
+        clock_rng, calibration_rng, *self._unit_rngs = rng.spawn(2 + len(cfg.poses))
+        self.rig = KinectRig.from_phantom(cfg, phantom)
+        self.plate = ChessboardPlate.from_config(cfg, phantom.bed_from_world)
+        self.calibration = calibrate_rig(self.rig, self.plate, calibration_rng)
+        self.world_from_cam_est = np.stack([c.world_from_cam for c in self.calibration])
+        times = frame_times(cfg, phantom.scenario.scenario.duration_s, clock_rng)  # (C, T)
+        order = np.argsort(times, axis=None, kind="stable")
+        self.t_s = times.ravel()[order]
+        self._unit_index = np.stack(np.unravel_index(order, times.shape), axis=1)  # (N, 2): camera, frame
+        self.log = KinectLog(self.rig, times, self.world_from_cam_est)
+        self._keep, self._recorder = keep_frames, recorder
+        self.consumers: list[Callable] = []
+        """Pipelines fed each frame as it is captured (observation only: time, depth, color)."""
+        self._cross = None
+        self._markers: MarkerSampler | None = None
+        self._cross_rng: np.random.Generator | None = None
+        self.keeper = StateKeeper([])
+        """Breathing states the cross-calibration is scored at (sampled with the sensors)."""
+        if recorder is not None:
+            recorder.log_kinect_rig(self.rig.world_from_cam, self.world_from_cam_est, self.rig.intrinsics.K,
+                                    (self.rig.intrinsics.width_px, self.rig.intrinsics.height_px))
+
+    def take(self, index: int, state: PhantomState) -> None:
+        camera, k = (int(v) for v in self._unit_index[index])
+        frame = self.rig.capture(state, camera, self._unit_rngs[camera])
+        if self._keep:
+            self.log.append(camera, k, frame)
+        if self.consumers:
+            from twin.surface.cloud import DepthFrame
+
+            observed = DepthFrame(t_s=frame.t_s, camera=camera, depth_m=frame.depth_m, color=frame.color)
+            for consumer in self.consumers:
+                consumer(observed)
+        if self._recorder is not None and k % KINECT_RERUN_EVERY == 0:
+            self._recorder.log_kinect(camera, k, frame, self.rig.intrinsics.K, self.world_from_cam_est[camera])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return self.log.arrays()
+
+    def link(self, sensors: dict[str, object], phantom: Phantom, rng: np.random.Generator) -> None:
+        """With a marker tracker: the paper's Kinect-NDI cross-calibration (A = R B + T from
+        marker placements on the chest at rest, sphere centers fitted in the fused cloud),
+        before the breathing frames, scored at a quarter, half and three quarters of a breath."""
+        markers = sensors.get("markers")
+        if markers is None:
+            return
+        from twin.sensors.marker_tracker import cross_calibrate, marker_placements
+
+        rest = phantom.state_at(0.0)
+        chest = phantom.skin_region == SKIN_REGION_CHEST
+        placements = marker_placements(rest.skin, chest, rest.marker_radius_m, rng)
+        self._cross = cross_calibrate(self.rig, markers.tracker, placements, rest.marker_radius_m,
+                                      self.world_from_cam_est, rng, skin=rest.skin)
+        self._markers, self._cross_rng = markers, rng
+        period_s, duration_s = phantom.scenario.breathing.period_s, phantom.scenario.scenario.duration_s
+        self.keeper = StateKeeper([f * period_s for f in (0.25, 0.5, 0.75) if f * period_s <= duration_s])
+
+    def metrics(self) -> dict:
+        """metrics.json `calibration`: plate calibration per unit, and with markers the
+        cross-calibration scored on the kept breathing states."""
+        from twin.scoring.calibration import calibration_metrics, score_cross_calibration
+        from twin.sensors.marker_tracker import capture_cross_calibration
+
+        if self._cross is None:
+            return calibration_metrics(self.calibration, self.rig.world_from_cam)
+        tracker = self._markers.tracker
+        capture = capture_cross_calibration(self._cross, self.rig, tracker, list(self.keeper.states),
+                                            self.world_from_cam_est, self._cross_rng)
+        score = score_cross_calibration(capture, list(self.keeper.states), tracker.tracker_from_world)
+        return calibration_metrics(self.calibration, self.rig.world_from_cam, self._cross, score,
+                                   tracker.tracker_from_world)
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+class MarkerSampler:
+    """The NDI-like tracker: marker centers at its rate in its own frame, NaN when occluded."""
+
+    section = "markers"
+
+    def __init__(self, phantom: Phantom, rng: np.random.Generator, recorder=None, keep_frames: bool = False):
+        from twin.sensors.marker_tracker import MarkerLog, MarkerTracker
+
+        self.tracker = MarkerTracker.from_phantom(phantom.scenario.markers, phantom)
+        self.t_s = self.tracker.sample_times(phantom.scenario.scenario.duration_s)
+        self.log = MarkerLog(self.t_s, len(phantom.scenario.markers.landmarks))
+        self._rng, self._recorder = rng, recorder
+
+    def take(self, index: int, state: PhantomState) -> None:
+        sample = self.tracker.capture(state, self._rng)
+        self.log.append(index, sample)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return self.log.arrays()
+
+    def metrics(self) -> dict:
+        centers = self.log.arrays()["centers_tracker_m"]
+        return {"samples": len(self.log), "rate_hz": self.tracker.cfg.rate_hz,
+                "occluded_fraction": [float(v) for v in np.isnan(centers[..., 0]).mean(axis=0)]}
+
+
+@dataclass(frozen=True)
+class SensorEntry:
+    """One sensor of the registry."""
+
+    table: str
+    """Scenario table that switches it on (also its name in the run: obs/<table>.npz)."""
+    stream: int
+    """Index of its child of the sensors' random stream (fixed: adding a sensor moves no draw)."""
+    factory: Callable[..., object]
+    """(phantom, rng, recorder, keep_frames) -> sampler."""
+
+
+SENSORS: list[SensorEntry] = [
+    SensorEntry("xray", 0, XraySampler),
+    SensorEntry("kinect", 1, KinectSampler),
+    SensorEntry("markers", 2, MarkerSampler),
+]
+"""Every sensor, in the order they are built. Streams 3 and 4 are the cross-calibration's and
+the planning channel's (SENSOR_STREAMS)."""
+
+CROSS_CALIBRATION_STREAM, PLANNING_STREAM = 3, 4
+SENSOR_STREAMS = 5
+"""Children of the sensors' stream spawned per run (spawn(n) gives the same first children for any n)."""
