@@ -8,11 +8,11 @@ from scipy.spatial.transform import Rotation
 
 from twin.config import parse_scenario
 from twin.phantom import Phantom
+from twin.scoring import pose_error
 from twin.sensors.calibration import (
     ChessboardPlate,
     calibrate_rig,
     plate_visible_fraction,
-    score,
     world_from_cam_eq12,
 )
 from twin.sensors.kinect import KinectConfig, KinectRig
@@ -69,7 +69,7 @@ def test_calibration_with_noise_is_within_1_deg_and_5_mm(phantom):
     assert visible == [1.0, 1.0]
     for r in results:
         assert r.ok, r.reason
-        error = score(r.world_from_cam, truth[r.camera])
+        error = pose_error(r.world_from_cam, truth[r.camera])
         assert error.rot_err_deg < 1.0 and error.trans_err_mm < 5.0
         assert error.rot_err_deg < 0.1 and error.trans_err_mm < 1.0      # what the twin achieves
         assert r.reprojection_rms_px < 0.1 and r.n_frames == 5
@@ -78,7 +78,7 @@ def test_calibration_with_noise_is_within_1_deg_and_5_mm(phantom):
 def test_calibration_without_noise_is_sub_millimetre(phantom):
     results, truth, _, _ = _calibrate(phantom, KinectConfig(noise=False))
     for r in results:
-        error = score(r.world_from_cam, truth[r.camera])
+        error = pose_error(r.world_from_cam, truth[r.camera])
         # the corners of the rendered (box-filtered) board are found to ~0.055 px RMS, with a
         # small systematic part that PnP turns into ~0.12 mm along the line of sight
         assert error.rot_err_deg < 0.02 and error.trans_err_mm < 0.3
@@ -89,7 +89,7 @@ def test_a_plate_turned_half_around_is_still_read_the_right_way(phantom):
     results, truth, plate, _ = _calibrate(phantom, KinectConfig(noise=False, plate_yaw_deg=180.0))
     for r in results:
         assert r.ok, r.reason
-        assert score(r.world_from_cam, truth[r.camera]).rot_err_deg < 0.1
+        assert pose_error(r.world_from_cam, truth[r.camera]).rot_err_deg < 0.1
 
 
 def test_a_tilted_plate_calibrates_or_says_it_cannot(phantom):
@@ -99,13 +99,13 @@ def test_a_tilted_plate_calibrates_or_says_it_cannot(phantom):
     results, truth, _, _ = _calibrate(phantom, KinectConfig(noise=True, plate_tilt_deg=10.0))
     for r in results:
         assert r.ok, r.reason
-        error = score(r.world_from_cam, truth[r.camera])
+        error = pose_error(r.world_from_cam, truth[r.camera])
         assert error.rot_err_deg < 1.0 and error.trans_err_mm < 5.0
     results, truth, _, _ = _calibrate(phantom, KinectConfig(noise=True, plate_tilt_deg=25.0))
     assert results[0].ok
     for r in results:
         if r.ok:
-            error = score(r.world_from_cam, truth[r.camera])
+            error = pose_error(r.world_from_cam, truth[r.camera])
             assert error.rot_err_deg < 1.0 and error.trans_err_mm < 5.0
         else:
             assert "plate not found" in r.reason and np.isnan(r.world_from_cam).all()
@@ -118,5 +118,5 @@ def test_a_plate_out_of_view_is_a_reported_failure(phantom):
     for r in results:
         assert not r.ok and "plate not found" in r.reason and "\n" not in r.reason
         assert np.isnan(r.world_from_cam).all()
-        error = score(r.world_from_cam, np.eye(4))
+        error = pose_error(r.world_from_cam, np.eye(4))
         assert np.isnan(error.rot_err_deg) and np.isnan(error.trans_err_mm)

@@ -15,18 +15,18 @@ from twin.geometry import kabsch
 from twin.groundtruth import SKIN_REGION_CHEST
 from twin.phantom import Phantom
 from twin.phantom.state import Mesh
-from twin.sensors.calibration import CameraCalibration, ChessboardPlate, calibrate_rig, calibration_metrics
+from twin.scoring import calibration_metrics, score_cross_calibration, transform_error
+from twin.sensors.calibration import CameraCalibration, ChessboardPlate, calibrate_rig
 from twin.sensors.kinect import KinectConfig, KinectRig
 from twin.sensors.marker_tracker import (
     MarkerTracker,
     MarkerTrackerConfig,
+    capture_cross_calibration,
     cross_calibrate,
     fit_sphere,
     marker_placements,
     match_by_shape,
-    score_cross_calibration,
     segments_blocked,
-    transform_error,
 )
 
 LANDMARKS = ["xiphoid", "umbilicus", "chest_left", "abdomen_right"]
@@ -161,7 +161,8 @@ def _cross_calibration(phantom, rest, breathing, noise: bool, seed: int = 0):
         placements = marker_placements(rest.skin, phantom.skin_region == SKIN_REGION_CHEST, rest.marker_radius_m,
                                        np.random.default_rng(seed))   # the paper: 3 markers, 5 placements
         cal = cross_calibrate(rig, tracker, placements, rest.marker_radius_m, estimate, rng, skin=rest.skin)
-        result = score_cross_calibration(cal, rig, tracker, breathing, estimate, rng)
+        capture = capture_cross_calibration(cal, rig, tracker, breathing, estimate, rng)
+        result = score_cross_calibration(capture, breathing, tracker.tracker_from_world)
         metrics = calibration_metrics(calibration, rig.world_from_cam, cal, result, tracker.tracker_from_world)
         json.dumps(metrics, allow_nan=False)                          # metrics.json-ready: no NaN
         assert metrics["ndi_err_max_mm"] == pytest.approx(result.err_max_mm)
@@ -256,8 +257,9 @@ def test_a_marker_never_visible_is_reported_not_a_crash(phantom, rest, breathing
                               np.random.default_rng(0), skin=rest.skin)
         assert not cal.ok and "fewer than 3" in cal.reason and "hidden from the tracker" in cal.reason
         assert np.isnan(cal.R).all()
-        result = score_cross_calibration(cal, rig, tracker, breathing[:1], rig.world_from_cam,
-                                         np.random.default_rng(0))
+        capture = capture_cross_calibration(cal, rig, tracker, breathing[:1], rig.world_from_cam,
+                                            np.random.default_rng(0))
+        result = score_cross_calibration(capture, breathing[:1], tracker.tracker_from_world)
     assert result.n_missing == len(LANDMARKS) and np.isnan(result.err_max_mm)
     failed = [CameraCalibration(0, False, np.full((4, 4), np.nan), "camera 0: calibration plate not found")]
     metrics = calibration_metrics(failed, np.stack([np.eye(4)]), cal, result, tracker.tracker_from_world)

@@ -12,7 +12,8 @@ in the world:
     eq. 2  x_c = R_m x_m + t_m      plate -> world, (R_m, t_m) the plate's known world pose
 
 so world_from_cam_est = [R_m R_s | t_m - R_m R_s t_s]. The pipelines use this estimate, not
-the true pose; `score` compares the two (rotation error, deg; camera-center error, mm).
+the true pose; twin.scoring.calibration compares the two (rotation error, deg; camera-center
+error, mm).
 
 Plate frame: origin at the center of the inner-corner grid, x along the grid's columns,
 y along its rows, z out of the printed face. Square (column 0, row 0), diagonally outside
@@ -28,7 +29,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from twin.geometry import rotation_error_deg
 from twin.sensors.kinect import ALBEDO_RGB, LABEL_PLATE
 
 if TYPE_CHECKING:
@@ -294,61 +294,5 @@ def plate_visible_fraction(rig: KinectRig, plate: ChessboardPlate, camera: int) 
     return float(inside.mean())
 
 
-@dataclass(frozen=True)
-class PoseError:
-    rot_err_deg: float
-    trans_err_mm: float
-    """Distance between the estimated and the true camera center, mm."""
-
-
-def score(estimate: np.ndarray, truth: np.ndarray) -> PoseError:
-    """Error of an estimated world_from_cam against the true one (NaN for a failed estimate)."""
-    if not np.all(np.isfinite(estimate)):
-        return PoseError(float("nan"), float("nan"))
-    return PoseError(rotation_error_deg(estimate[:3, :3], truth[:3, :3]),
-                     float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) * 1000.0))
-
-
-def calibration_metrics(calibrations: list[CameraCalibration], world_from_cam_true: np.ndarray,
-                        cross=None, cross_score=None, tracker_from_world: np.ndarray | None = None) -> dict:
-    """The metrics.json section `calibration`: per-unit plate calibration errors and, if given, the
-    Kinect-NDI cross-calibration's (twin.sensors.marker_tracker.CrossCalibration and its score).
-    Failures are reported (ok false, the reason; errors null), never as numbers."""
-
-    def number(x: float) -> float | None:
-        return float(x) if np.isfinite(x) else None
-
-    errors = [score(c.world_from_cam, world_from_cam_true[c.camera]) for c in calibrations]
-    out = {
-        "kinect_ok": [c.ok for c in calibrations],
-        "kinect_rot_err_deg": [number(e.rot_err_deg) for e in errors],
-        "kinect_trans_err_mm": [number(e.trans_err_mm) for e in errors],
-        "kinect_reprojection_rms_px": [number(c.reprojection_rms_px) for c in calibrations],
-        "kinect_failures": [c.reason for c in calibrations if not c.ok],
-    }
-    if cross is not None:
-        from twin.sensors.marker_tracker import transform_error
-
-        rot, trans = transform_error(cross, tracker_from_world) if tracker_from_world is not None else (
-            float("nan"), float("nan"))
-        out.update({
-            "ndi_ok": bool(cross.ok), "ndi_reason": cross.reason, "ndi_pairs": int(cross.n_pairs),
-            "ndi_fit_residual_rms_mm": number(cross.residual_rms_mm),
-            "ndi_transform_rot_err_deg": number(rot), "ndi_transform_trans_err_mm": number(trans),
-        })
-    if cross_score is not None:
-        vs = cross_score.err_vs_tracker_mm
-        out.update({
-            "ndi_err_max_mm": number(cross_score.err_max_mm), "ndi_err_rms_mm": number(cross_score.err_rms_mm),
-            "ndi_err_vs_tracker_max_mm": number(float(np.nanmax(vs))) if np.isfinite(vs).any() else None,
-            "ndi_missing": int(cross_score.n_missing),
-            # the paper's Fig. 9: per breathing state (rows) and marker (columns), null where unseen
-            "ndi_err_mm_per_state": [[number(v) for v in row] for row in cross_score.err_mm],
-            "ndi_err_vs_tracker_mm_per_state": [[number(v) for v in row] for row in vs],
-        })
-    return out
-
-
-__all__ = ["CAPTURE_FRAMES", "CameraCalibration", "ChessboardPlate", "PlateSurface", "PoseError",
-           "calibrate_camera", "calibrate_rig", "calibration_metrics", "cam_from_plate", "detect_corners",
-           "plate_visible_fraction", "score", "world_from_cam_eq12"]
+__all__ = ["CAPTURE_FRAMES", "CameraCalibration", "ChessboardPlate", "PlateSurface", "calibrate_camera",
+           "calibrate_rig", "cam_from_plate", "detect_corners", "plate_visible_fraction", "world_from_cam_eq12"]

@@ -15,10 +15,11 @@ Kinect pair and the tracker record together. Marker pixels are segmented in the 
 color images (chromaticity), back-projected with the ESTIMATED extrinsics into one cloud,
 clustered, and a sphere of the known radius is fitted to each cluster (least squares);
 the fitted centers B and the tracker's centers A give A = R B + T (Kabsch / Umeyama
-without scale, over all placements). Scoring maps the cloud-fitted centers of the run's
-own markers at a few breathing states through (R, T) and measures their distance to the
-tracker's measurement (the paper's Fig. 9 error) and to the exact centers in the tracker
-frame (ground truth).
+without scale, over all placements). `capture_cross_calibration` maps the cloud-fitted
+centers of the run's own markers at a few breathing states through (R, T), beside the
+tracker's samples of the same states; twin.scoring.calibration measures their distance to
+the tracker's measurement (the paper's Fig. 9 error) and to the exact centers in the
+tracker frame (ground truth).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from twin.camera import depth_to_points
-from twin.geometry import kabsch, rotation_error_deg, transform_points
+from twin.geometry import kabsch, transform_points
 from twin.schema import Frozen
 from twin.sensors.kinect import LookAt
 
@@ -475,69 +476,37 @@ def cross_calibrate(rig: KinectRig, tracker: MarkerTracker, placements_world_m: 
 
 
 @dataclass(frozen=True)
-class CrossCalibrationScore:
-    """Errors of Kinect-derived marker centers mapped into the tracker frame, over the evaluation states."""
+class CrossCalibrationCapture:
+    """The cross-calibration put to use at a few evaluation states: the Kinect-derived marker
+    centers mapped into the tracker frame, beside the tracker's own samples of the same
+    instants (observations only; twin.scoring.calibration compares them with the truth)."""
 
-    err_mm: np.ndarray
-    """(S, M) distance to the exact center in the tracker frame (ground truth), mm; NaN where the
-    marker was not found in the cloud."""
-    err_vs_tracker_mm: np.ndarray
-    """(S, M) distance to the tracker's (noisy) measurement, mm (the paper's Fig. 9); NaN where either
-    is missing."""
-    n_missing: int
-    """Marker instances not found in the cloud (reported, not silently dropped)."""
-
-    @property
-    def err_max_mm(self) -> float:
-        return float(np.nanmax(self.err_mm)) if np.isfinite(self.err_mm).any() else float("nan")
-
-    @property
-    def err_rms_mm(self) -> float:
-        e = self.err_mm[np.isfinite(self.err_mm)]
-        return float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")
+    cloud_centers_tracker_m: tuple[np.ndarray, ...]
+    """Per state (K, 3): the sphere centers fitted in the fused cloud, mapped by (R, T), m, in
+    the order found (largest cluster first); (0, 3) when the cross-calibration failed."""
+    tracker_centers_m: np.ndarray
+    """(S, M, 3) the tracker's sample of each state, m; NaN rows where a marker was not seen."""
 
 
-def score_cross_calibration(cal: CrossCalibration, rig: KinectRig, tracker: MarkerTracker,
-                            states: Sequence[PhantomState], world_from_cam_est: np.ndarray,
-                            rng: np.random.Generator) -> CrossCalibrationScore:
-    """Map the cloud-fitted centers of the states' markers into the tracker frame and compare.
+def capture_cross_calibration(cal: CrossCalibration, rig: KinectRig, tracker: MarkerTracker,
+                              states: Sequence[PhantomState], world_from_cam_est: np.ndarray,
+                              rng: np.random.Generator) -> CrossCalibrationCapture:
+    """Map the cloud-fitted centers of the states' markers into the tracker frame.
 
     Per state both units render it (the same instant: the comparison isolates calibration
-    from time offsets), frames are corrupted (cfg.noise), spheres fitted in the fused cloud,
-    mapped with (R, T); each fitted center is matched to the nearest true marker (the
-    markers are centimeters apart) and compared with it and with the tracker's sample.
+    from time offsets), frames are corrupted (cfg.noise), spheres fitted in the fused cloud
+    and mapped with (R, T); the tracker samples the same state.
     """
-    n_markers = len(states[0].marker_centers_m) if states else 0
-    err = np.full((len(states), n_markers), np.nan)
-    err_ndi = np.full((len(states), n_markers), np.nan)
-    missing = 0
-    for s, state in enumerate(states):
+    mapped, samples = [], []
+    for state in states:
         clean = [rig.render(state, c) for c in range(rig.n_cameras)]
         frames = [rig.corrupt(f, rng, others=[g for g in clean if g.camera != f.camera]) for f in clean] \
             if rig.cfg.noise else clean
         fits = cloud_marker_centers(frames, world_from_cam_est, rig, state.marker_radius_m)
-        truth = transform_points(tracker.tracker_from_world, state.marker_centers_m)
-        sample = tracker.capture(state, rng).centers_tracker_m
-        if not cal.ok:
-            missing += n_markers
-            continue
-        found = np.zeros(n_markers, bool)
-        for fit in fits:
-            mapped = cal.apply(fit.center_m)
-            m = int(np.argmin(np.linalg.norm(truth - mapped, axis=1)))
-            if found[m]:
-                continue
-            found[m] = True
-            err[s, m] = np.linalg.norm(mapped - truth[m]) * 1000.0
-            err_ndi[s, m] = np.linalg.norm(mapped - sample[m]) * 1000.0
-        missing += int((~found).sum())
-    return CrossCalibrationScore(err_mm=err, err_vs_tracker_mm=err_ndi, n_missing=missing)
-
-
-def transform_error(cal: CrossCalibration, tracker_from_world: np.ndarray) -> tuple[float, float]:
-    """(rotation error deg, translation error mm at the world origin) of (R, T) against the true
-    tracker_from_world (exact only if the cloud frame were the true world)."""
-    if not cal.ok:
-        return float("nan"), float("nan")
-    return (rotation_error_deg(cal.R, tracker_from_world[:3, :3]),
-            float(np.linalg.norm(cal.T - tracker_from_world[:3, 3]) * 1000.0))
+        samples.append(tracker.capture(state, rng).centers_tracker_m)
+        # one center at a time, as the score has always been computed (same rounding)
+        centers = [cal.apply(fit.center_m) for fit in fits] if cal.ok else []
+        mapped.append(np.array(centers, float).reshape(-1, 3))
+    n_markers = len(states[0].marker_centers_m) if states else 0
+    return CrossCalibrationCapture(cloud_centers_tracker_m=tuple(mapped),
+                                   tracker_centers_m=np.array(samples, float).reshape(len(states), n_markers, 3))
