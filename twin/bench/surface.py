@@ -93,7 +93,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     s_lle = time.perf_counter() - started
 
     # Stage 3 per frame vs once: how far each set's own ICP moves unit 1 from the first one's.
-    from twin.sensors.kinect import rotation_error_deg
+    from twin.geometry import rotation_error_deg
 
     icp_ms, icp_rot_deg, icp_shift_mm = [], [], []
     for k in sorted(checked):
