@@ -49,7 +49,6 @@ from pydantic import Field, model_validator
 
 from twin.camera import Intrinsics
 from twin.geometry import look_at, transform_points
-from twin.geometry import rotation_error_deg  # noqa: F401  only for twin/bench/surface.py, which imports it from here
 from twin.schema import Frozen, ScenarioError
 from twin.sensors import tof_noise
 from twin.sensors.tof_noise import Illuminator, ToFNoiseConfig, depth_gradients, valid_box
