@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 
 from twin.breathing import make_breathing
-from twin.config import BreathingConfig
+from twin.config import IrregularBreathing
 
 PATH = Path(__file__).resolve().parents[1] / "assets" / "traces" / "irregular_60s.csv"
 
 
 def trace_csv() -> str:
     rng = np.random.default_rng(20261212)
-    cfg = BreathingConfig(model="irregular", period_s=4.2, period_cv=0.2, amplitude_cv=0.2)
+    cfg = IrregularBreathing(period_s=4.2, period_cv=0.2, amplitude_cv=0.2)
     t = np.arange(0.0, 60.0, 0.04)
     value = 12.0 + 30.0 * make_breathing(cfg, 60.0, rng).abdomen(t) + 0.6 * rng.standard_normal(t.size)
     return "time_s,value\n" + "".join(f"{a:.2f},{b:.3f}\n" for a, b in zip(t, value))

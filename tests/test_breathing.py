@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from twin.breathing import lujan_cycle, make_breathing, read_trace
-from twin.config import BreathingConfig, BreathHold, Cough, ScenarioError
+from twin.config import BreathHold, Cough, IrregularBreathing, LujanBreathing, ScenarioError, TraceBreathing
 from conftest import ROOT
 
 
@@ -16,7 +16,7 @@ def test_lujan_shape():
 
 
 def test_regular_period_and_lag():
-    cfg = BreathingConfig(period_s=4.0, chest_lag_s=0.3)
+    cfg = LujanBreathing(period_s=4.0, chest_lag_s=0.3)
     b = make_breathing(cfg, 20.0, np.random.default_rng(0))
     t = np.linspace(0.0, 20.0, 4001)
     assert np.allclose(b.abdomen(t), b.abdomen(t + 4.0), atol=1e-12)
@@ -26,7 +26,7 @@ def test_regular_period_and_lag():
 
 
 def test_irregular_cycles_have_the_asked_variability():
-    cfg = BreathingConfig(model="irregular", period_s=4.0, period_cv=0.15, amplitude_cv=0.2)
+    cfg = IrregularBreathing(period_s=4.0, period_cv=0.15, amplitude_cv=0.2)
     b = make_breathing(cfg, 4000.0, np.random.default_rng(5))
     cycles = b._pattern.cycles
     real = cycles.start_s >= 0
@@ -37,7 +37,7 @@ def test_irregular_cycles_have_the_asked_variability():
 
 
 def test_irregular_is_deterministic_per_seed():
-    cfg = BreathingConfig(model="irregular", period_cv=0.2, amplitude_cv=0.2)
+    cfg = IrregularBreathing(period_cv=0.2, amplitude_cv=0.2)
     t = np.linspace(0, 30, 3001)
     one, two = (make_breathing(cfg, 30.0, np.random.default_rng(9)).abdomen(t) for _ in range(2))
     other = make_breathing(cfg, 30.0, np.random.default_rng(10)).abdomen(t)
@@ -46,14 +46,14 @@ def test_irregular_is_deterministic_per_seed():
 
 def test_drift_moves_the_baseline():
     # +6 mm/min of cranial tumor drift with 12 mm SI motion: the driver's baseline falls 0.5 per minute.
-    cfg = BreathingConfig(model="irregular", tumor_si_mm=12.0, drift_mm_per_min=6.0)
+    cfg = IrregularBreathing(tumor_si_mm=12.0, drift_mm_per_min=6.0)
     b = make_breathing(cfg, 60.0, np.random.default_rng(0))
     ends = np.arange(0.0, 60.0, 4.0)  # end-exhale instants of the (regular) cycles
     assert np.polyfit(ends, b.abdomen(ends), 1)[0] == pytest.approx(-0.5 / 60.0, rel=1e-9)
 
 
 def test_breath_hold_holds_at_end_inhale():
-    cfg = BreathingConfig(breath_holds=[BreathHold(start_s=4.5, duration_s=10.0)])
+    cfg = LujanBreathing(breath_holds=[BreathHold(start_s=4.5, duration_s=10.0)])
     b = make_breathing(cfg, 30.0, np.random.default_rng(0))
     # The next end-inhale after 4.5 s is at 6 s: held until 16 s, then the breath goes on.
     held = np.linspace(6.0, 16.0, 101)
@@ -63,9 +63,9 @@ def test_breath_hold_holds_at_end_inhale():
 
 
 def test_cough_is_a_brief_excursion():
-    cfg = BreathingConfig(coughs=[Cough(t_s=4.0, amplitude=1.5, duration_s=0.5)])
+    cfg = LujanBreathing(coughs=[Cough(t_s=4.0, amplitude=1.5, duration_s=0.5)])
     b = make_breathing(cfg, 10.0, np.random.default_rng(0))
-    plain = make_breathing(BreathingConfig(), 10.0, np.random.default_rng(0))
+    plain = make_breathing(LujanBreathing(), 10.0, np.random.default_rng(0))
     assert b.abdomen(4.0) - plain.abdomen(4.0) == pytest.approx(1.5)
     assert b.chest(4.0) - plain.chest(4.0) == pytest.approx(1.5)  # both compartments at once
     assert b.abdomen(4.3) == pytest.approx(plain.abdomen(4.3))
@@ -76,7 +76,7 @@ def test_trace_replay_normalizes_to_typical_breath(tmp_path):
     value = 3.0 + 2.0 * np.sin(2 * np.pi * t / 4.0)  # mean end-exhale 1, end-inhale 5
     path = tmp_path / "trace.csv"
     path.write_text("time_s,value\n" + "".join(f"{a},{b}\n" for a, b in zip(t, value)))
-    cfg = BreathingConfig(model="trace", trace_file=path)
+    cfg = TraceBreathing(trace_file=path)
     b = make_breathing(cfg, 30.0, np.random.default_rng(0), path)
     # A 0.3 s moving average flattens a sine's extrema by (1 - sinc) ~ 0.4 %: the tolerance.
     assert b.abdomen(1.0) == pytest.approx(1.0, abs=0.01) and b.abdomen(3.0) == pytest.approx(0.0, abs=0.01)
@@ -88,7 +88,7 @@ def test_trace_errors(tmp_path):
     t = np.arange(0.0, 10.0, 0.1)
     short.write_text("time_s,value\n" + "".join(f"{a},{np.sin(a)}\n" for a in t))
     with pytest.raises(ScenarioError, match="covers 9.9 s but the scenario runs 30.0 s"):
-        make_breathing(BreathingConfig(model="trace", trace_file=short), 30.0, np.random.default_rng(0), short)
+        make_breathing(TraceBreathing(trace_file=short), 30.0, np.random.default_rng(0), short)
     flat = tmp_path / "flat.csv"
     flat.write_text("time_s,value\n" + "".join(f"{a},1.0\n" for a in t))
     with pytest.raises(ScenarioError, match="constant"):

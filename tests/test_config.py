@@ -51,6 +51,14 @@ def test_missing_scenario_file(tmp_path):
     ({"breathing": {"model": "lujan", "period_cv": 0.1}}, "period_cv is only used with model = 'irregular'"),
     ({"breathing": {"hysteresis_mm": 2.0, "chest_lag_s": 0.0}}, "needs chest_lag_s != 0"),
     ({"breathing": {"model": "trace"}}, "needs trace_file"),
+    # the table is one class per model (a discriminated union); the file spells no tag
+    ({"breathing": {"model": "log"}}, r"breathing.model = 'log': allowed lujan, irregular, trace$"),
+    ({"breathing": {"model": "trace", "trace_file": "x.csv", "chest_ratio_cv": 0.1}},
+     r"breathing.chest_ratio_cv is only used with model = 'lujan' or 'irregular', not 'trace'$"),
+    ({"breathing": {"period": 4.0}}, r"unknown key 'breathing.period'; allowed here: abdomen_rise_mm, breath_holds, "
+                                     r"chest_lag_s, chest_ratio_cv, chest_rise_mm, coughs, hysteresis_mm, model, n, period_s, "
+                                     r"tumor_ap_mm, tumor_chest_share, tumor_lr_mm, tumor_si_mm$"),
+    ({"breathing": {"period_s": 0.5}}, r"breathing.period_s = 0.5: Input should be greater than or equal to 1"),
     ({"tumor": {"offset_mm": [1.0, 2.0]}}, "needs 3 values"),
     ({"tumor": {"lobe": "liver"}}, "tumor.lobe = 'liver'"),
     ({"tracking": {"methods": ["3dr"]}}, r"\[tracking\] needs an \[xray\] table"),
@@ -65,6 +73,12 @@ def test_inconsistent_keys(tables, match):
 
 
 ALL_TABLES = {"markers": {}, "kinect": {}, "xray": {}, "tracking": {"methods": ["3dr"]}, "surface": {}}
+
+
+def test_list_keys_are_frozen_too():
+    scenario = parse_scenario({"markers": {}, "xray": {}, "tracking": {"methods": ["3dr"]}})
+    assert scenario.tracking.methods == ("3dr",) and isinstance(scenario.markers.landmarks, tuple)
+    assert isinstance(scenario.breathing.breath_holds, tuple) and isinstance(scenario.breathing.coughs, tuple)
 
 
 @pytest.mark.parametrize("component, field, value", [

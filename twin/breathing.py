@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import find_peaks
 
-from twin.config import BreathingConfig, ScenarioError
+from twin.config import BreathingConfig, IrregularBreathing, LujanBreathing, ScenarioError, TraceBreathing
 
 # Per-cycle draws are clipped so that no cycle is absurd (a 0.2 s breath, a negative
 # amplitude): period within [0.4, 2.0] x nominal, amplitude within [0.2, 2.0] x nominal.
@@ -183,7 +183,7 @@ def make_breathing(cfg: BreathingConfig, duration_s: float, rng: np.random.Gener
                    trace_path: Path | None = None) -> Breathing:
     """The drivers for a run of `duration_s`; irregular draws come from `rng`."""
     lag = abs(cfg.chest_lag_s)
-    if cfg.model == "trace":
+    if isinstance(cfg, TraceBreathing):
         if trace_path is None:
             raise ScenarioError("breathing.trace_file: model = 'trace' needs a trace file")
         t_s, value = read_trace(trace_path)
@@ -196,7 +196,7 @@ def make_breathing(cfg: BreathingConfig, duration_s: float, rng: np.random.Gener
     else:
         cycles = _draw_cycles(cfg, duration_s + lag, rng)
         drift_per_s = 0.0
-        if cfg.model == "irregular" and cfg.drift_mm_per_min:
+        if isinstance(cfg, IrregularBreathing) and cfg.drift_mm_per_min:
             # Drift in mm of the tumor's SI baseline, positive cranial; the tumor moves
             # caudally (-y) as the abdominal driver rises, hence the sign.
             drift_per_s = -cfg.drift_mm_per_min / 60.0 / cfg.tumor_si_mm
@@ -226,9 +226,9 @@ def make_breathing(cfg: BreathingConfig, duration_s: float, rng: np.random.Gener
     return Breathing(cfg, pattern, holds)
 
 
-def _draw_cycles(cfg: BreathingConfig, until_s: float, rng: np.random.Generator) -> _Cycles:
+def _draw_cycles(cfg: LujanBreathing | IrregularBreathing, until_s: float, rng: np.random.Generator) -> _Cycles:
     """Cycles covering [-(3 periods + lag), until_s + 2 periods]; the first cycle at t >= 0 starts at 0."""
-    regular = cfg.model == "lujan"
+    regular = isinstance(cfg, LujanBreathing)
     lag = abs(cfg.chest_lag_s)
     starts, periods, amplitudes = [], [], []
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field, ValidationError, model_validator
+from pydantic import BaseModel, Discriminator, Field, Tag, ValidationError, model_validator
 
 from twin.schema import Frozen, ScenarioError, read_toml
 
@@ -52,9 +52,10 @@ class Cough(Frozen):
     """Duration of the whole cough, s (about 0.3-0.6 s in adults)."""
 
 
-class BreathingConfig(Frozen):
-    model: Literal["lujan", "irregular", "trace"] = "lujan"
-    """lujan: periodic Lujan et al. 1999; irregular: per-cycle random period and amplitude; trace: replay a CSV."""
+class _BreathingBase(Frozen):
+    """What every breathing model shares: the nominal breath, the tumor's and the skin's
+    amplitudes, the compartments' timing, breath holds and coughs."""
+
     period_s: Annotated[float, Field(ge=1.0, le=20.0)] = 4.0
     """Nominal breathing period, s (adults at rest: 3-6 s)."""
     n: Annotated[int, Field(ge=1, le=6)] = 2
@@ -73,45 +74,80 @@ class BreathingConfig(Frozen):
     """Anterior rise of the abdominal skin, peak-to-peak, mm."""
     chest_lag_s: Annotated[float, Field(ge=-2.0, le=2.0)] = 0.0
     """Phase lag of the thoracic compartment behind the abdominal one, s (negative: chest leads)."""
-    period_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
-    """irregular: coefficient of variation of the period, drawn per cycle."""
-    amplitude_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
-    """irregular: coefficient of variation of the amplitude, drawn per cycle."""
-    drift_mm_per_min: Annotated[float, Field(ge=-20.0, le=20.0)] = 0.0
-    """irregular: drift of the tumor's SI baseline (and of everything the diaphragm moves), mm/min."""
-    chest_ratio_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
-    """Breath-to-breath variation of the thoraco-abdominal partition: coefficient of variation
-    of the thoracic compartment's amplitude relative to the abdominal one, drawn per cycle
-    (Konno & Mead's rib-cage/abdomen partition varies from breath to breath); lujan and irregular."""
     tumor_chest_share: Annotated[float, Field(ge=0.0, le=0.9)] = 0.0
     """Share of the tumor's SI motion that follows the thoracic compartment (rib-cage expansion
     also pulls the lower lobes); 0: the tumor follows the diaphragm alone."""
-    trace_file: Path | None = None
-    """trace: CSV with columns time_s,value; a path relative to the scenario file."""
-    breath_holds: list[BreathHold] = []
+    breath_holds: tuple[BreathHold, ...] = ()
     """Breath holds, any model."""
-    coughs: list[Cough] = []
+    coughs: tuple[Cough, ...] = ()
     """Coughs, any model."""
 
     @model_validator(mode="after")
-    def _model_keys_agree(self) -> BreathingConfig:
-        if self.model == "trace" and self.trace_file is None:
-            raise ValueError("model = 'trace' needs trace_file (a CSV time_s,value)")
-        if self.model != "trace" and self.trace_file is not None:
-            raise ValueError(f"trace_file is only used with model = 'trace', not {self.model!r}")
-        irregular = {"period_cv": self.period_cv, "amplitude_cv": self.amplitude_cv,
-                     "drift_mm_per_min": self.drift_mm_per_min}
-        if self.model != "irregular":
-            for key, value in irregular.items():
-                if value != 0.0:
-                    raise ValueError(f"{key} is only used with model = 'irregular', not {self.model!r}")
-        if self.model == "trace" and self.chest_ratio_cv != 0.0:
-            raise ValueError("chest_ratio_cv is per breathing cycle; a trace has no drawn cycles (use lujan or irregular)")
-        if self.drift_mm_per_min != 0.0 and self.tumor_si_mm == 0.0:
-            raise ValueError("drift_mm_per_min needs tumor_si_mm > 0 (drift is scaled by the SI motion)")
+    def _loop_needs_a_lag(self):
         if self.hysteresis_mm > 0.0 and self.chest_lag_s == 0.0:
             raise ValueError("hysteresis_mm > 0 needs chest_lag_s != 0: the loop comes from the chest's lag")
         return self
+
+
+class _CycleBreathing(_BreathingBase):
+    chest_ratio_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
+    """Breath-to-breath variation of the thoraco-abdominal partition: coefficient of variation
+    of the thoracic compartment's amplitude relative to the abdominal one, drawn per cycle
+    (Konno & Mead's rib-cage/abdomen partition varies from breath to breath)."""
+
+
+class LujanBreathing(_CycleBreathing):
+    """Periodic breathing, Lujan et al. 1999 (twin.breathing)."""
+
+    model: Literal["lujan"] = "lujan"
+
+
+class IrregularBreathing(_CycleBreathing):
+    """The Lujan cycle with a period and amplitude drawn per cycle, and a baseline drift."""
+
+    model: Literal["irregular"] = "irregular"
+    period_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
+    """Coefficient of variation of the period, drawn per cycle."""
+    amplitude_cv: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
+    """Coefficient of variation of the amplitude, drawn per cycle."""
+    drift_mm_per_min: Annotated[float, Field(ge=-20.0, le=20.0)] = 0.0
+    """Drift of the tumor's SI baseline (and of everything the diaphragm moves), mm/min."""
+
+    @model_validator(mode="after")
+    def _drift_needs_motion(self) -> IrregularBreathing:
+        if self.drift_mm_per_min != 0.0 and self.tumor_si_mm == 0.0:
+            raise ValueError("drift_mm_per_min needs tumor_si_mm > 0 (drift is scaled by the SI motion)")
+        return self
+
+
+class TraceBreathing(_BreathingBase):
+    """A recorded surrogate replayed (twin.breathing: normalized to its typical breath)."""
+
+    model: Literal["trace"] = "trace"
+    trace_file: Path | None = None
+    """CSV with columns time_s,value; a path relative to the scenario file."""
+
+    @model_validator(mode="after")
+    def _needs_a_file(self) -> TraceBreathing:
+        if self.trace_file is None:
+            raise ValueError("model = 'trace' needs trace_file (a CSV time_s,value)")
+        return self
+
+
+BREATHING_MODELS: dict[str, type[_BreathingBase]] = {
+    "lujan": LujanBreathing, "irregular": IrregularBreathing, "trace": TraceBreathing}
+"""The [breathing] table's `model` -> its config class (the default model: lujan)."""
+
+
+def _breathing_model(value: Any) -> str:
+    return value.get("model", "lujan") if isinstance(value, dict) else getattr(value, "model", "lujan")
+
+
+BreathingConfig = Annotated[
+    Annotated[LujanBreathing, Tag("lujan")] | Annotated[IrregularBreathing, Tag("irregular")]
+    | Annotated[TraceBreathing, Tag("trace")],
+    Discriminator(_breathing_model)]
+"""The [breathing] table: one class per `model` (lujan when absent)."""
 
 
 Lobe = Literal["right_lower", "right_upper", "right_middle", "left_lower", "left_upper"]
@@ -172,7 +208,7 @@ class MarkersConfig(MarkerTrackerConfig):
     """Skin markers (physical spheres on the skin, ground truth) and the NDI-like tracker
     that observes them (noise_mm, rate_hz, its pose: twin.sensors.marker_tracker)."""
 
-    landmarks: Annotated[list[Landmark], Field(min_length=1, max_length=16)] = ["xiphoid", "umbilicus"]
+    landmarks: Annotated[tuple[Landmark, ...], Field(min_length=1, max_length=16)] = ("xiphoid", "umbilicus")
     """Skin landmarks that carry a marker sphere."""
     diameter_mm: Annotated[float, Field(gt=0.0, le=30.0)] = 11.5
     """Marker sphere diameter, mm (NDI passive spheres: 11.5 mm)."""
@@ -223,7 +259,7 @@ class Scenario(Frozen):
     """A validated scenario. `source` is the file it came from (None if built in code)."""
 
     scenario: ScenarioMeta = ScenarioMeta()
-    breathing: BreathingConfig = BreathingConfig()
+    breathing: BreathingConfig = LujanBreathing()
     tumor: TumorConfig = TumorConfig()
     phantom: PhantomConfig = PhantomConfig()
     markers: MarkersConfig | None = None
@@ -247,8 +283,17 @@ class Scenario(Frozen):
         return (base / relative).resolve()
 
 
+def _without_tags(loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    """The error location as the file spells it: without the breathing model's union tag."""
+    if len(loc) > 1 and loc[0] == "breathing" and loc[1] in BREATHING_MODELS:
+        return loc[:1] + loc[2:]
+    return loc
+
+
 def _allowed_keys(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
     """Field names of the model that holds `loc` (for unknown-key messages)."""
+    if len(loc) > 1 and loc[0] == "breathing" and loc[1] in BREATHING_MODELS:
+        model, loc = BREATHING_MODELS[loc[1]], loc[2:]
     for part in loc[:-1]:
         if isinstance(part, int):
             continue
@@ -263,10 +308,19 @@ def _allowed_keys(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
 
 def _one_line(error: ValidationError, where: str) -> str:
     first = error.errors()[0]
-    loc = tuple(first["loc"])
+    raw = tuple(first["loc"])
+    loc = _without_tags(raw)
     dotted = ".".join(str(p) for p in loc) or "(top level)"
+    if first["type"] == "union_tag_invalid":
+        return (f"{where}: {dotted}.model = {first['input'].get('model')!r}: allowed "
+                + ", ".join(BREATHING_MODELS))
     if first["type"] == "extra_forbidden":
-        allowed = ", ".join(_allowed_keys(Scenario, loc))
+        if loc[0] == "breathing" and len(loc) == 2 and raw[1] in BREATHING_MODELS:
+            owners = [name for name, cls in BREATHING_MODELS.items() if loc[1] in cls.model_fields]
+            if owners:
+                return (f"{where}: breathing.{loc[1]} is only used with model = "
+                        + " or ".join(repr(o) for o in owners) + f", not {raw[1]!r}")
+        allowed = ", ".join(_allowed_keys(Scenario, raw))
         return f"{where}: unknown key {dotted!r}; allowed here: {allowed}"
     msg = first["msg"].removeprefix("Value error, ")
     if first["type"] in {"value_error", "assertion_error"} and not loc[1:]:
@@ -281,7 +335,7 @@ def parse_scenario(data: dict[str, Any], *, source: Path | None = None) -> Scena
         scenario = Scenario.model_validate({**data, "source": source})
     except ValidationError as error:
         raise ScenarioError(_one_line(error, where)) from None
-    trace = scenario.breathing.trace_file
+    trace = getattr(scenario.breathing, "trace_file", None)
     if trace is not None and not scenario.resolve_path(trace).is_file():
         raise ScenarioError(f"{where}: breathing.trace_file = {str(trace)!r}: no such file "
                             f"(resolved to {scenario.resolve_path(trace)})")
@@ -308,7 +362,7 @@ def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
 def scenario_to_toml(scenario: Scenario) -> str:
     """The resolved scenario as TOML text (every default written out)."""
     data = scenario.model_dump(mode="json", exclude_none=True)
-    if scenario.breathing.trace_file is not None:
+    if getattr(scenario.breathing, "trace_file", None) is not None:
         data["breathing"]["trace_file"] = str(scenario.resolve_path(scenario.breathing.trace_file))
     return _dump_toml(data)
 

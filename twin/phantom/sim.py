@@ -37,7 +37,7 @@ import trimesh
 from scipy.spatial.transform import Rotation, Slerp
 
 from twin.breathing import Breathing, make_breathing, read_trace
-from twin.config import Scenario
+from twin.config import LujanBreathing, Scenario, TraceBreathing
 from twin.groundtruth import SKIN_REGION_ABDOMEN, SKIN_REGION_CHEST
 from twin.phantom.anatomy import Anatomy, Torso, build_anatomy
 from twin.phantom.motion import RespiratoryField, respiratory_field
@@ -202,7 +202,8 @@ class Phantom:
         self.skin_region = skin_regions(torso, self.anatomy.organs["skin"])
 
         duration = scenario.scenario.duration_s
-        trace = scenario.resolve_path(scenario.breathing.trace_file) if scenario.breathing.trace_file else None
+        trace_file = getattr(scenario.breathing, "trace_file", None)
+        trace = scenario.resolve_path(trace_file) if trace_file else None
         self.breathing: Breathing = make_breathing(scenario.breathing, duration, breathing_rng, trace)
         self.field: RespiratoryField = respiratory_field(scenario.breathing, self.anatomy,
                                                          _calibration(scenario, trace))
@@ -390,14 +391,14 @@ def _rescale(commanded: float, desired: float, realized: float) -> float:
 def _calibration(scenario: Scenario, trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nominal drivers over whole cycles, on which the tumor's loop and AP are solved:
     four regular Lujan cycles, or the whole trace for trace scenarios."""
-    cfg = scenario.breathing.model_copy(update={"breath_holds": [], "coughs": []})
-    if cfg.model == "trace":
+    cfg = scenario.breathing.model_copy(update={"breath_holds": (), "coughs": ()})
+    if isinstance(cfg, TraceBreathing):
         t_trace, _ = read_trace(trace)
         breathing = make_breathing(cfg, float(t_trace[-1]), np.random.default_rng(0), trace)
         t = np.arange(0.0, t_trace[-1], 0.005)
     else:
-        regular = cfg.model_copy(update={"model": "lujan", "period_cv": 0.0, "amplitude_cv": 0.0,
-                                         "drift_mm_per_min": 0.0, "chest_ratio_cv": 0.0})
+        shared = cfg.model_dump(include=set(LujanBreathing.model_fields) - {"model", "chest_ratio_cv"})
+        regular = LujanBreathing(**shared)
         breathing = make_breathing(regular, 4 * cfg.period_s, np.random.default_rng(0))
         t = np.arange(0.0, 4 * cfg.period_s, 0.005)
     return breathing.abdomen(t), breathing.chest(t), breathing.phase(t)
