@@ -8,7 +8,7 @@ import pytest
 
 from twin.config import load_scenario
 from twin.run import PipelineError, run_scenario, simulate
-from twin.surface import surface_params
+from twin.surface import SurfaceParams
 from twin.surface.cloud import CloudScene, DepthFrame
 from twin.surface.pipeline import FrontEndParams, SurfaceFrontEnd, estimate_tumor, frames_from_obs, resample
 from twin.surface.voxel import SurfaceInputError
@@ -114,7 +114,7 @@ def test_front_end_records_failed_frame_sets_and_goes_on():
 
 
 def test_a_sequence_too_short_for_lle_is_a_clear_error():
-    params = surface_params(load_scenario(ROOT / "scenes" / "regular.toml").surface)
+    params = SurfaceParams.from_config(load_scenario(ROOT / "scenes" / "regular.toml").surface)
     with pytest.raises(SurfaceInputError, match="LLE with K = 30 neighbours needs at least 32"):
         estimate_tumor(np.arange(10) / 30.0, [None] * 10, np.arange(10) / 30.0, np.zeros((10, 3)), params)
 

@@ -35,10 +35,10 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     from twin.phantom import Phantom
     from twin.sensors.calibration import ChessboardPlate, calibrate_rig
     from twin.sensors.kinect import KinectRig
-    from twin.surface import front_end_params, surface_params
+    from twin.surface import SurfaceParams
     from twin.surface.cloud import CloudScene, DepthFrame, icp_correction
     from twin.surface.lle import fit_lle
-    from twin.surface.pipeline import faithful_grid, fast_grid, voxel_iou
+    from twin.surface.pipeline import FrontEndParams, faithful_grid, fast_grid, voxel_iou
     from twin.surface.voxel import occupancy_vectors
 
     if frames < 2 or lle_frames < 40:
@@ -55,7 +55,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         plate = ChessboardPlate.from_config(scenario.kinect, phantom.bed_from_world)
         poses = np.stack([c.world_from_cam for c in calibrate_rig(rig, plate, rng.spawn(1)[0])])
         scene = CloudScene(world_from_cam=poses, K=rig.intrinsics.K, bed_from_world=phantom.bed_from_world)
-        params = front_end_params(scenario.surface, scenario.kinect.rate_hz)
+        params = FrontEndParams.from_config(scenario.surface, scenario.kinect.rate_hz)
         noise = rng.spawn(1)[0]
         sets = []   # one breath at the Kinect rate (the LLE input), `frames` of them also faithful
         for t in np.arange(0.0, scenario.breathing.period_s, 1.0 / scenario.kinect.rate_hz):
@@ -87,7 +87,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     sequence = np.repeat(vectors, int(np.ceil(lle_frames / len(vectors))), axis=0)[:lle_frames].copy()
     flips = flip_rng.random((lle_frames, len(varying))) < 0.01
     sequence[:, varying] ^= flips
-    lle_params = surface_params(scenario.surface).lle
+    lle_params = SurfaceParams.from_config(scenario.surface).lle
     started = time.perf_counter()
     fit_lle(sequence, lle_params)
     s_lle = time.perf_counter() - started

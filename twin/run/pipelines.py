@@ -170,14 +170,13 @@ class SurfacePipeline:
         self.planning: PlanningSampler | None = None
 
     def attach(self, sim: Simulation, rng: np.random.Generator) -> list:
-        from twin.surface import front_end_params
         from twin.surface.cloud import CloudScene
-        from twin.surface.pipeline import SurfaceFrontEnd
+        from twin.surface.pipeline import FrontEndParams, SurfaceFrontEnd
 
         kinect = sim.sensors["kinect"]
         scene = CloudScene(world_from_cam=kinect.world_from_cam_est, K=kinect.rig.intrinsics.K,
                            bed_from_world=sim.bed_from_world)
-        self.front = SurfaceFrontEnd(scene, front_end_params(self.scenario.surface, self.scenario.kinect.rate_hz))
+        self.front = SurfaceFrontEnd(scene, FrontEndParams.from_config(self.scenario.surface, self.scenario.kinect.rate_hz))
         kinect.consumers.append(self.front.push)
         self.planning = PlanningSampler(self.scenario, rng)
         return [self.planning]

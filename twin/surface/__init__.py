@@ -91,9 +91,9 @@ __all__ = [
     "MarkerBaseline", "MarkerPCA", "PCAResult", "PhysicalFeatures", "SurfaceCorrelation",
     "SurfaceFeatures", "SurfaceInputError", "SurfaceParams", "TemplateBox", "TwoPhaseModel", "VoxelGrid", "best_dimension",
     "causal_phases", "evaluate_split", "feature_vector", "find_extrema", "fit_lle", "fit_pca", "fit_single",
-    "fit_two_phase", "front_end_params", "marker_baseline", "marker_pca", "mesh_area_m2", "mesh_volume_m3", "occupancy_vectors",
+    "fit_two_phase", "marker_baseline", "marker_pca", "mesh_area_m2", "mesh_volume_m3", "occupancy_vectors",
     "pearson", "pearson_per_dimension", "physical_features", "principal_motion_range_m", "rmse",
-    "split_phases", "surface_correlation", "surface_params", "surface_features", "template_box", "voxel_area_m2",
+    "split_phases", "surface_correlation", "surface_features", "template_box", "voxel_area_m2",
     "voxel_volume_m3", "voxelize_mesh",
 ]
 
@@ -121,28 +121,6 @@ class SurfaceParams:
                           contribution=cfg.contribution, tie_break=cfg.tie_break),
             correlation=CorrelationParams(degree=cfg.degree, train_fraction=cfg.train_fraction),
             lle_fit=cfg.lle_fit)
-
-
-def surface_params(cfg) -> SurfaceParams:
-    """SurfaceParams.from_config (kept for the benches until they move to it)."""
-    return SurfaceParams.from_config(cfg)
-
-
-def front_end_params(cfg, kinect_rate_hz: float):
-    """Stages 1-9 settings from the [surface] table."""
-    from twin.surface.cloud import CloudParams, ICPParams
-    from twin.surface.heightfield import HeightFieldParams
-    from twin.surface.pipeline import FrontEndParams
-    from twin.surface.watertight import WatertightParams
-
-    every = max(1, round(kinect_rate_hz / cfg.rate_hz))
-    rate = kinect_rate_hz / every
-    return FrontEndParams(
-        mode=cfg.mode, every=every,
-        check_every=0 if cfg.check_every_s == 0 else max(1, round(cfg.check_every_s * rate)),
-        cloud=CloudParams(icp=ICPParams(mode=cfg.icp)),
-        watertight=WatertightParams(poisson_depth=cfg.poisson_depth),
-        heightfield=HeightFieldParams(voxel_m=cfg.voxel_mm / 1000.0))
 
 
 @dataclass

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.surface.cloud import (CloudParams, CloudScene, DepthFrame, PairSynchronizer, frame_set_time_s, fuse,
-                                icp_correction, mls_smooth, remove_outliers, segment, thin)
+from twin.surface.cloud import (CloudParams, CloudScene, DepthFrame, ICPParams, PairSynchronizer, frame_set_time_s,
+                                fuse, icp_correction, mls_smooth, remove_outliers, segment, thin)
 from twin.surface.heightfield import HeightFieldParams, heightfield_grid, heightfield_plane_z
 from twin.surface.voxel import SurfaceInputError, VoxelGrid, voxelize_mesh
 from twin.surface.watertight import (WatertightParams, boundary_points, poisson_mesh, projection_plane_z,
@@ -49,6 +49,19 @@ class FrontEndParams:
     def __post_init__(self) -> None:
         if self.mode not in ("faithful", "fast"):
             raise SurfaceInputError(f"surface mode {self.mode!r} is unknown; allowed: faithful, fast")
+
+    @classmethod
+    def from_config(cls, cfg, kinect_rate_hz: float) -> FrontEndParams:
+        """Stages 1-9 settings from the scenario's [surface] table (twin.config.SurfaceConfig)
+        for a Kinect at kinect_rate_hz: every n-th set so that about cfg.rate_hz are processed."""
+        every = max(1, round(kinect_rate_hz / cfg.rate_hz))
+        rate = kinect_rate_hz / every
+        return cls(
+            mode=cfg.mode, every=every,
+            check_every=0 if cfg.check_every_s == 0 else max(1, round(cfg.check_every_s * rate)),
+            cloud=CloudParams(icp=ICPParams(mode=cfg.icp)),
+            watertight=WatertightParams(poisson_depth=cfg.poisson_depth),
+            heightfield=HeightFieldParams(voxel_m=cfg.voxel_mm / 1000.0))
 
 
 class _Clock:

@@ -59,9 +59,6 @@ def outcome_from_folder(folder: Path, wall_s: float | None = None, raised: str |
 
 
 def _worker_setup(threads: int | None) -> None:
-    if not os.environ.get("DISPLAY"):  # as twin.cli: headless GL through EGL, before any GL import
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if threads is None:
         return
     # Workers share the cores: each gets cpus / workers threads (numba's DRR, BLAS), not all.
