@@ -128,12 +128,12 @@ def load_twin_run(run_dir: str):
     """(pair, centers (T, 3) m at the X-ray frames, images (T, 2, H, W), InitialTumor) of a twin
     run saved with --save-obs: the tumor's known state at t = 0 is its GT centre and box."""
     from twin.groundtruth import load_gt
-    from twin.tracking import InitialTumor, XrayPair
+    from twin.tracking import InitialTumor, XrayViews
 
     x = dict(np.load(f"{run_dir}/obs/xray.npz"))
     gt = load_gt(f"{run_dir}/gt.npz")
     centers = gt["tumor_center_m"][np.searchsorted(gt["t_s"], x["t_s"] - 1e-9)]
-    pair = XrayPair(P=x["P"], source_m=x["source_m"], image_shape=x["images"].shape[-2:])
+    pair = XrayViews(P=x["P"], source_m=x["source_m"], image_shape=x["images"].shape[-2:])
     return pair, centers, x["images"], InitialTumor(center_m=centers[0], box_px=x["gt_box_px"][0])
 
 

@@ -25,7 +25,7 @@ def phantom():
 
 def _calibrate(phantom, cfg: KinectConfig, seed: int = 3):
     with KinectRig.from_phantom(cfg, phantom) as rig:
-        plate = ChessboardPlate.from_config(cfg, phantom.bed_from_world)
+        plate = ChessboardPlate.from_config(cfg, phantom.bed_shift_m)
         results = calibrate_rig(rig, plate, np.random.default_rng(seed))
         return results, rig.world_from_cam.copy(), plate, [plate_visible_fraction(rig, plate, c)
                                                            for c in range(rig.n_cameras)]

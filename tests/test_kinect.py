@@ -30,7 +30,7 @@ from twin.sensors.kinect import (
     frame_times,
     schedule,
 )
-from twin.sensors.marker_tracker import marker_mask
+from twin.sensors.cross_calibration import marker_mask
 from twin.surface.cloud import CloudScene, DepthFrame, fuse
 
 K = KINECT_V2
@@ -111,7 +111,7 @@ def test_look_at_is_opencv_and_up_is_up():
 
 
 def test_default_poses_stand_beside_the_bed_about_1m_from_the_torso(phantom, phantom_rig):
-    torso_center = np.array([0.0, 0.0, 0.115]) - phantom.bed_from_world
+    torso_center = np.array([0.0, 0.0, 0.115]) - phantom.bed_shift_m
     eyes = phantom_rig.world_from_cam[:, :3, 3]
     assert eyes[0, 0] > torso_center[0] + 0.4 and eyes[1, 0] < torso_center[0] - 0.4   # one each side
     distances = np.linalg.norm(eyes - torso_center, axis=1)
@@ -164,7 +164,7 @@ def test_clean_points_lie_on_the_true_skin(phantom_rig, state):
         assert np.percentile(distance, 99) * 1000 < 0.5
     # the surface pipeline's fusion of the pair: one point per valid pixel of either unit
     frames = [phantom_rig.render(state, c) for c in range(phantom_rig.n_cameras)]
-    scene = CloudScene(world_from_cam=phantom_rig.world_from_cam, K=K.K, bed_from_world=np.zeros(3))
+    scene = CloudScene(world_from_cam=phantom_rig.world_from_cam, K=K.K, bed_shift_m=np.zeros(3))
     cloud = fuse([DepthFrame(f.t_s, f.camera, f.depth_m, f.color) for f in frames], scene)
     assert len(cloud.points_m) == len(cloud.colors) == len(cloud.camera) == sum(int((f.depth_m > 0).sum())
                                                                                  for f in frames)
@@ -177,8 +177,8 @@ def test_the_pair_sees_the_anterior_and_lateral_surface(phantom, phantom_rig, st
     skin = trimesh.Trimesh(state.skin.vertices_m, state.skin.faces, process=False)
     normals = skin.vertex_normals
     torso = phantom.anatomy.torso
-    y_bed = state.skin.vertices_m[:, 1] + phantom.bed_from_world[1]
-    z_bed = state.skin.vertices_m[:, 2] + phantom.bed_from_world[2]
+    y_bed = state.skin.vertices_m[:, 1] + phantom.bed_shift_m[1]
+    z_bed = state.skin.vertices_m[:, 2] + phantom.bed_shift_m[2]
     wanted = (normals[:, 2] > -0.3) & (np.abs(normals[:, 1]) < 0.7) & (z_bed > 0.02) \
         & (np.abs(y_bed) < torso.length_m / 2 - 0.03)
     seen = np.zeros(len(normals), bool)
@@ -207,7 +207,7 @@ def test_color_separates_skin_bed_and_markers(phantom_rig, state):
     # a calibration capture with spheres over the plate: still only the spheres pass the marker test
     from twin.sensors.calibration import ChessboardPlate
 
-    plate = ChessboardPlate.from_config(KinectConfig(), phantom_rig.bed_from_world)
+    plate = ChessboardPlate.from_config(KinectConfig(), phantom_rig.bed_shift_m)
     spheres = plate.corners_world()[[0, 20, 40]] + [0.0, 0.0, 0.00575]
     capture = phantom_rig.render_scene(1, t_s=0.0, plate=plate.surface(), marker_centers_m=spheres,
                                        marker_radius_m=0.00575)

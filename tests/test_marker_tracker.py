@@ -18,16 +18,9 @@ from twin.phantom.state import Mesh
 from twin.scoring import calibration_metrics, score_cross_calibration, transform_error
 from twin.sensors.calibration import CameraCalibration, ChessboardPlate, calibrate_rig
 from twin.sensors.kinect import KinectConfig, KinectRig
-from twin.sensors.marker_tracker import (
-    MarkerTracker,
-    MarkerTrackerConfig,
-    capture_cross_calibration,
-    cross_calibrate,
-    fit_sphere,
-    marker_placements,
-    match_by_shape,
-    segments_blocked,
-)
+from twin.sensors.cross_calibration import (capture_cross_calibration, cross_calibrate, fit_sphere, marker_placements,
+                                            match_by_shape)
+from twin.sensors.marker_tracker import MarkerTracker, MarkerTrackerConfig, segments_blocked
 
 LANDMARKS = ["xiphoid", "umbilicus", "chest_left", "abdomen_right"]
 
@@ -156,7 +149,7 @@ def _cross_calibration(phantom, rest, breathing, noise: bool, seed: int = 0):
     rng = np.random.default_rng(seed)
     with KinectRig.from_phantom(cfg, phantom) as rig:
         tracker = MarkerTracker.from_phantom(tracker_cfg, phantom)
-        calibration = calibrate_rig(rig, ChessboardPlate.from_config(cfg, phantom.bed_from_world), rng)
+        calibration = calibrate_rig(rig, ChessboardPlate.from_config(cfg, phantom.bed_shift_m), rng)
         estimate = np.stack([c.world_from_cam for c in calibration])
         placements = marker_placements(rest.skin, phantom.skin_region == SKIN_REGION_CHEST, rest.marker_radius_m,
                                        np.random.default_rng(seed))   # the paper: 3 markers, 5 placements

@@ -71,7 +71,7 @@ def test_state_is_ground_truth(phantom):
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
     assert state.tumor_center_m[1] < -0.010  # inhalation moves the tumor caudally (15 mm SI scenario)
     skin = state.skin.vertices_m
-    bed_z = -phantom.bed_from_world[2]
+    bed_z = -phantom.bed_shift_m[2]
     bottom = rest.skin.vertices_m[:, 2] <= bed_z + 1e-9
     assert np.allclose(skin[bottom, 2], bed_z, atol=1e-9)  # the back stays on the bed (pinned layer)
     for name, mesh in state.organs.items():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from twin.surface.cloud import (Cloud, CloudScene, DenoiseParams, DepthFrame, ICPParams, PairSynchronizer,
+from twin.surface.cloud import (Cloud, CloudScene, DenoiseParams, DepthFrame, ICPParams, FrameSynchronizer,
                                 SegmentParams, bilateral_depth, fuse, mls_smooth, register_icp,
                                 remove_outliers, segment)
 from twin.surface.voxel import SurfaceInputError
@@ -19,7 +19,7 @@ def frame(t_s, camera, depth=None):
 
 
 def test_synchronizer_pairs_each_unit0_frame_with_the_nearest_unit1_frame_streaming():
-    sync = PairSynchronizer(2, max_skew_s=0.02)
+    sync = FrameSynchronizer(2, max_skew_s=0.02)
     t0 = np.arange(10) / 30.0
     t1 = t0 + 0.012
     arrivals = sorted([(t, 0) for t in t0] + [(t, 1) for t in t1])
@@ -34,7 +34,7 @@ def test_synchronizer_pairs_each_unit0_frame_with_the_nearest_unit1_frame_stream
 
 
 def test_synchronizer_drops_a_set_whose_partner_frame_is_missing():
-    sync = PairSynchronizer(2, max_skew_s=1 / 60)
+    sync = FrameSynchronizer(2, max_skew_s=1 / 60)
     sets = []
     for t, c in [(0.0, 0), (0.005, 1), (0.0333, 0), (0.0667, 0), (0.0717, 1)]:  # unit 1 lost its 2nd frame
         sets += sync.push(frame(t, c))
@@ -45,7 +45,7 @@ def test_synchronizer_drops_a_set_whose_partner_frame_is_missing():
 
 def test_synchronizer_rejects_an_unknown_camera():
     with pytest.raises(SurfaceInputError, match="camera 2"):
-        PairSynchronizer(2).push(frame(0.0, 2))
+        FrameSynchronizer(2).push(frame(0.0, 2))
 
 
 def test_bilateral_filter_reduces_noise_on_a_plane_and_keeps_the_step_and_the_invalid_pixels():
@@ -68,7 +68,7 @@ def test_fusion_puts_a_fronto_parallel_plane_at_its_world_height():
     world_from_cam = np.eye(4)
     world_from_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])     # looking down -z from 1.5 m
     world_from_cam[:3, 3] = [0.1, 0.2, 1.5]
-    scene = CloudScene(world_from_cam=np.stack([world_from_cam]), K=K, bed_from_world=np.zeros(3))
+    scene = CloudScene(world_from_cam=np.stack([world_from_cam]), K=K, bed_shift_m=np.zeros(3))
     depth = np.full((424, 512), 1.2, np.float32)
     cloud = fuse([frame(0.0, 0, depth)], scene)
     np.testing.assert_allclose(cloud.points_m[:, 2], 1.5 - np.float32(1.2), atol=1e-12)   # the float32 depth, exactly
@@ -77,7 +77,7 @@ def test_fusion_puts_a_fronto_parallel_plane_at_its_world_height():
 
 
 def test_fuse_says_which_frame_set_has_no_depth():
-    scene = CloudScene(world_from_cam=np.stack([np.eye(4)] * 2), K=K, bed_from_world=np.zeros(3))
+    scene = CloudScene(world_from_cam=np.stack([np.eye(4)] * 2), K=K, bed_shift_m=np.zeros(3))
     with pytest.raises(SurfaceInputError, match="no valid depth"):
         fuse([frame(0.0, 0, np.zeros((8, 8), np.float32)), frame(0.0, 1, np.zeros((8, 8), np.float32))], scene)
 
@@ -85,7 +85,7 @@ def test_fuse_says_which_frame_set_has_no_depth():
 def test_scene_without_a_calibrated_unit_is_refused():
     poses = np.stack([np.eye(4), np.full((4, 4), np.nan)])
     with pytest.raises(SurfaceInputError, match="camera 1 has no calibrated pose"):
-        CloudScene(world_from_cam=poses, K=K, bed_from_world=np.zeros(3))
+        CloudScene(world_from_cam=poses, K=K, bed_shift_m=np.zeros(3))
 
 
 def cloud_of(points, colors=SKIN, camera=0):
@@ -120,7 +120,7 @@ def test_icp_recovers_a_small_known_motion_of_an_asymmetric_scene():
 
 
 def test_segmentation_keeps_skin_in_the_box_and_drops_couch_and_far_points():
-    scene = CloudScene(world_from_cam=np.stack([np.eye(4)]), K=K, bed_from_world=np.zeros(3))
+    scene = CloudScene(world_from_cam=np.stack([np.eye(4)]), K=K, bed_shift_m=np.zeros(3))
     skin = cloud_of([[0.0, 0.0, 0.1], [0.1, -0.2, 0.2]])
     couch = cloud_of([[0.0, 0.0, 0.1]], COUCH)
     low = cloud_of([[0.0, 0.0, 0.01]])                 # skin colored but on the couch
@@ -140,7 +140,7 @@ def test_mls_pulls_noisy_sphere_samples_onto_the_sphere_with_outward_normals():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     d = d[d[:, 2] > 0.2]                                 # the cap a camera above sees
     points = radius * d + rng.normal(0, sigma, d.shape)
-    scene = CloudScene(world_from_cam=np.stack([np.eye(4)]), K=K, bed_from_world=np.zeros(3))
+    scene = CloudScene(world_from_cam=np.stack([np.eye(4)]), K=K, bed_shift_m=np.zeros(3))
     scene.world_from_cam[0, :3, 3] = [0.0, 0.0, 1.0]     # the unit 1 m above the center
     out = mls_smooth(cloud_of(points), scene)
     residual = np.linalg.norm(out.points_m, axis=1) - radius

@@ -97,7 +97,7 @@ def _scene():
     poses = np.stack([np.eye(4), np.eye(4)])
     poses[:, :3, :3] = np.diag([1.0, -1.0, -1.0])   # looking down from 1 m over the couch
     poses[:, 2, 3] = 1.0
-    return CloudScene(world_from_cam=poses, K=K, bed_from_world=np.zeros(3))
+    return CloudScene(world_from_cam=poses, K=K, bed_shift_m=np.zeros(3))
 
 
 def test_front_end_records_failed_frame_sets_and_goes_on():
@@ -124,7 +124,7 @@ def test_the_pipeline_rerun_offline_from_saved_frames_gives_the_same_voxels():
     scenario = load_scenario(ROOT / "scenes" / "regular.toml", {"scenario.duration_s": 1.0, "surface.check_every_s": 0.0})
     sim = simulate(scenario.model_copy(update={"xray": None, "tracking": None}), keep_kinect_frames=True)
     obs = sim.sensors["kinect"].arrays()
-    scene = CloudScene(world_from_cam=obs["world_from_cam_est"], K=obs["K"], bed_from_world=sim.surface.scene.bed_from_world)
+    scene = CloudScene(world_from_cam=obs["world_from_cam_est"], K=obs["K"], bed_shift_m=sim.surface.scene.bed_shift_m)
     offline = SurfaceFrontEnd(scene, sim.surface.params)
     for frame in frames_from_obs(obs):
         offline.push(frame)

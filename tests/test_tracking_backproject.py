@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from twin.tracking import TrackingInputError, XrayPair
+from twin.tracking import TrackingInputError, XrayViews
 from twin.tracking.backproject import ray_midpoint, triangulate
 from twin.tracking.synthetic import pinhole_pair
 
@@ -38,4 +38,4 @@ def test_skew_rays_midpoint():
 def test_pair_checks_the_source():
     pair = pinhole_pair(256)
     with pytest.raises(TrackingInputError, match=r"source_m\[1\].*not the centre of projection"):
-        XrayPair(P=pair.P, source_m=pair.source_m + [[0, 0, 0], [0.0, 0.01, 0]], image_shape=(256, 256))
+        XrayViews(P=pair.P, source_m=pair.source_m + [[0, 0, 0], [0.0, 0.01, 0]], image_shape=(256, 256))

@@ -261,7 +261,7 @@ def phantom():
 
 @pytest.fixture(scope="module")
 def real(phantom):
-    pair = XrayPair.for_phantom(XrayConfig(), phantom)
+    pair = XrayPair.from_phantom(XrayConfig(), phantom)
     state = phantom.state_at(0.5)
     clean = pair.render_clean(state)
     return pair, state, clean
@@ -391,7 +391,7 @@ def test_sequence_and_log_have_the_obs_file_layout(phantom):
     cfg = XrayConfig(size_px=256, rate_hz=10.0, photons=1e4, noise_sigma=0.01, blur_px=0.7)
     times = frame_times(cfg, 0.2)
     np.testing.assert_allclose(times, [0.0, 0.1, 0.2])
-    pair = XrayPair.for_phantom(cfg, phantom)
+    pair = XrayPair.from_phantom(cfg, phantom)
     log = XrayLog(pair)
     start = phantom.time_s
     for frame, truth in render_sequence(phantom, pair, start + 0.5 + times, np.random.default_rng(1)):

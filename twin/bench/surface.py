@@ -52,9 +52,9 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     phantom = Phantom(scenario, rng.spawn(1)[0])
     rig = KinectRig.from_phantom(scenario.kinect, phantom)
     try:
-        plate = ChessboardPlate.from_config(scenario.kinect, phantom.bed_from_world)
+        plate = ChessboardPlate.from_config(scenario.kinect, phantom.bed_shift_m)
         poses = np.stack([c.world_from_cam for c in calibrate_rig(rig, plate, rng.spawn(1)[0])])
-        scene = CloudScene(world_from_cam=poses, K=rig.intrinsics.K, bed_from_world=phantom.bed_from_world)
+        scene = CloudScene(world_from_cam=poses, K=rig.intrinsics.K, bed_shift_m=phantom.bed_shift_m)
         params = FrontEndParams.from_config(scenario.surface, scenario.kinect.rate_hz)
         noise = rng.spawn(1)[0]
         sets = []   # one breath at the Kinect rate (the LLE input), `frames` of them also faithful

@@ -184,8 +184,8 @@ class Phantom:
         anatomy_rng, breathing_rng = rng.spawn(2)
         self.anatomy: Anatomy = build_anatomy(ph, scenario.tumor, anatomy_rng)
         torso = self.anatomy.torso
-        self.bed_from_world = self.anatomy.tumor_center_m.copy()
-        """Translation (3,): bed frame = world + bed_from_world."""
+        self.bed_shift_m = self.anatomy.tumor_center_m.copy()
+        """Translation (3,): bed frame = world + bed_shift_m."""
 
         marker_names = list(scenario.markers.landmarks) if scenario.markers else []
         self.marker_radius_m = scenario.markers.diameter_mm / 2000.0 if scenario.markers else 0.0
@@ -359,7 +359,7 @@ class Phantom:
         rotations = Rotation.from_quat(np.stack([p.tumor_quat_wxyz, c.tumor_quat_wxyz]), scalar_first=True)
         R = Slerp([0.0, 1.0], rotations)(w).as_matrix()
 
-        shift = -self.bed_from_world
+        shift = -self.bed_shift_m
         world_from_body = np.eye(4)
         world_from_body[:3, :3] = R
         world_from_body[:3, 3] = tumor_pos + shift
@@ -378,7 +378,7 @@ class Phantom:
     def bed(self) -> Mesh:
         """The couch top, world frame."""
         mesh = bed_mesh(self.anatomy.torso)
-        return Mesh(mesh.vertices_m - self.bed_from_world, mesh.faces)
+        return Mesh(mesh.vertices_m - self.bed_shift_m, mesh.faces)
 
 
 def _rescale(commanded: float, desired: float, realized: float) -> float:

@@ -92,10 +92,10 @@ class XrayTrackingPipeline:
     def run(self, sim: Simulation, truth: dict[str, np.ndarray], rng: np.random.Generator,
             recorder) -> tuple[dict[str, np.ndarray], dict]:
         from twin.scoring import xray_tracking_metrics
-        from twin.tracking import InitialTumor, TrackingInputError, TrackingParams, XrayPair, run_method
+        from twin.tracking import InitialTumor, TrackingInputError, TrackingParams, XrayViews, run_method
 
         cfg, xray = self.scenario.tracking, sim.sensors["xray"].arrays()
-        pair = XrayPair(P=xray["P"], source_m=xray["source_m"], image_shape=xray["images"].shape[-2:])
+        pair = XrayViews(P=xray["P"], source_m=xray["source_m"], image_shape=xray["images"].shape[-2:])
         init = InitialTumor(center_m=xray["gt_center_m"][0], box_px=xray["gt_box_px"][0])
         params = TrackingParams.from_config(cfg)
         T = len(xray["t_s"])
@@ -175,7 +175,7 @@ class SurfacePipeline:
 
         kinect = sim.sensors["kinect"]
         scene = CloudScene(world_from_cam=kinect.world_from_cam_est, K=kinect.rig.intrinsics.K,
-                           bed_from_world=sim.bed_from_world)
+                           bed_shift_m=sim.bed_shift_m)
         self.front = SurfaceFrontEnd(scene, FrontEndParams.from_config(self.scenario.surface, self.scenario.kinect.rate_hz))
         kinect.consumers.append(self.front.push)
         self.planning = PlanningSampler(self.scenario, rng)

@@ -109,8 +109,8 @@ class Simulation:
 
     gt: GroundTruthLog
     sensors: dict[str, object]
-    bed_from_world: np.ndarray
-    """Translation (3,) from world to the bed frame (twin.phantom.Phantom.bed_from_world):
+    bed_shift_m: np.ndarray
+    """Translation (3,) from world to the bed frame (twin.phantom.Phantom.bed_shift_m):
     set-up knowledge a pipeline may use (the couch is where the plan put it)."""
     pipelines: list = field(default_factory=list)
     """The scenario's pipelines (twin.run.pipelines), in registration order."""
@@ -138,7 +138,7 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     phantom = Phantom(scenario, streams.phantom)
     sim = Simulation(
         gt=GroundTruthLog(phantom, np.arange(0.0, meta.duration_s + 1e-9, 1.0 / meta.gt_rate_hz), recorder),
-        sensors={}, bed_from_world=phantom.bed_from_world)
+        sensors={}, bed_shift_m=phantom.bed_shift_m)
     sensor_rngs = streams.sensors.spawn(SENSOR_STREAMS)
     if not sensors:
         scenario = scenario.model_copy(update={"kinect": None, "xray": None, "markers": None, "surface": None,

@@ -63,7 +63,7 @@ class XraySampler:
         from twin.sensors.xray import XrayLog, XrayPair, frame_times
 
         cfg = phantom.scenario.xray
-        self.pair = XrayPair.for_phantom(cfg, phantom)
+        self.pair = XrayPair.from_phantom(cfg, phantom)
         self.log = XrayLog(self.pair)
         self.t_s = frame_times(cfg, phantom.scenario.scenario.duration_s)
         self.flags: list[str] = []
@@ -108,7 +108,7 @@ class KinectSampler:
         cfg = phantom.scenario.kinect
         clock_rng, calibration_rng, *self._unit_rngs = rng.spawn(2 + len(cfg.poses))
         self.rig = KinectRig.from_phantom(cfg, phantom)
-        self.plate = ChessboardPlate.from_config(cfg, phantom.bed_from_world)
+        self.plate = ChessboardPlate.from_config(cfg, phantom.bed_shift_m)
         self.calibration = calibrate_rig(self.rig, self.plate, calibration_rng)
         self.world_from_cam_est = np.stack([c.world_from_cam for c in self.calibration])
         times = frame_times(cfg, phantom.scenario.scenario.duration_s, clock_rng)  # (C, T)
@@ -152,7 +152,7 @@ class KinectSampler:
         markers = sensors.get("markers")
         if markers is None:
             return
-        from twin.sensors.marker_tracker import cross_calibrate, marker_placements
+        from twin.sensors.cross_calibration import cross_calibrate, marker_placements
 
         rest = phantom.state_at(0.0)
         chest = phantom.skin_region == SKIN_REGION_CHEST
@@ -167,7 +167,7 @@ class KinectSampler:
         """metrics.json `calibration`: plate calibration per unit, and with markers the
         cross-calibration scored on the kept breathing states."""
         from twin.scoring.calibration import calibration_metrics, score_cross_calibration
-        from twin.sensors.marker_tracker import capture_cross_calibration
+        from twin.sensors.cross_calibration import capture_cross_calibration
 
         if self._cross is None:
             return calibration_metrics(self.calibration, self.rig.world_from_cam)

@@ -19,7 +19,7 @@ from twin.geometry import rotation_error_deg, transform_points
 if TYPE_CHECKING:
     from twin.phantom.state import PhantomState
     from twin.sensors.calibration import CameraCalibration
-    from twin.sensors.marker_tracker import CrossCalibration, CrossCalibrationCapture
+    from twin.sensors.cross_calibration import CrossCalibration, CrossCalibrationCapture
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ def calibration_metrics(calibrations: list[CameraCalibration], world_from_cam_tr
                         tracker_from_world: np.ndarray | None = None) -> dict:
     """The metrics.json section `calibration`: per-unit plate calibration errors against
     world_from_cam_true (C, 4, 4) and, if given, the Kinect-NDI cross-calibration's
-    (twin.sensors.marker_tracker.CrossCalibration and its score; tracker_from_world (4, 4) the
+    (twin.sensors.cross_calibration.CrossCalibration and its score; tracker_from_world (4, 4) the
     tracker's true pose). Failures are reported (ok false, the reason; errors null), never as
     numbers."""
 

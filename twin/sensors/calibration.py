@@ -73,7 +73,7 @@ class ChessboardPlate:
         return self.square_m
 
     @classmethod
-    def from_config(cls, cfg: KinectConfig, bed_from_world: np.ndarray) -> ChessboardPlate:
+    def from_config(cls, cfg: KinectConfig, bed_shift_m: np.ndarray) -> ChessboardPlate:
         """The plate of [kinect] plate_* keys: center in the bed frame, yaw about the vertical, tilt
         about its long side; at yaw 0 its columns run along the couch (superior)."""
         yaw, tilt = np.radians(cfg.plate_yaw_deg), np.radians(cfg.plate_tilt_deg)
@@ -83,7 +83,7 @@ class ChessboardPlate:
         rx = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
         pose = np.eye(4)
         pose[:3, :3] = rz @ base @ rx
-        pose[:3, 3] = np.asarray(cfg.plate_center_mm, float) / 1000.0 - np.asarray(bed_from_world, float)
+        pose[:3, 3] = np.asarray(cfg.plate_center_mm, float) / 1000.0 - np.asarray(bed_shift_m, float)
         return cls(world_from_plate=pose, inner_corners=tuple(cfg.plate_inner_corners),
                    square_m=cfg.plate_square_mm / 1000.0)
 

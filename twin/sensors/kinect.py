@@ -88,9 +88,9 @@ class LookAt(Frozen):
             raise ValueError(f"up = {list(self.up)} is along the view direction (or zero)")
         return self
 
-    def world_from_cam(self, bed_from_world: np.ndarray) -> np.ndarray:
-        """(4, 4) OpenCV camera -> world, m (bed_from_world: (3,) shift, bed = world + it)."""
-        shift = -np.asarray(bed_from_world, float) if self.frame == "bed" else np.zeros(3)
+    def world_from_cam(self, bed_shift_m: np.ndarray) -> np.ndarray:
+        """(4, 4) OpenCV camera -> world, m (bed_shift_m: (3,) shift, bed = world + it)."""
+        shift = -np.asarray(bed_shift_m, float) if self.frame == "bed" else np.zeros(3)
         eye = np.asarray(self.eye_mm, float) / 1000.0 + shift
         target = np.asarray(self.target_mm, float) / 1000.0 + shift
         return look_at(eye, target, np.asarray(self.up, float))
@@ -458,16 +458,16 @@ def shade(label: np.ndarray, cos_incidence: np.ndarray, albedo_rgb: np.ndarray |
 class KinectRig:
     """The Kinect units of one scene: true poses, one shared renderer, clean render and corruption.
 
-    skin_faces: the skin's fixed topology; bed: the couch (world) or None; bed_from_world:
+    skin_faces: the skin's fixed topology; bed: the couch (world) or None; bed_shift_m:
     (3,) shift of the bed frame (poses given in the bed frame are resolved with it).
     """
 
     def __init__(self, cfg: KinectConfig, *, skin_faces: np.ndarray, bed: Mesh | None = None,
-                 bed_from_world: np.ndarray | None = None, intrinsics: Intrinsics = KINECT_V2):
+                 bed_shift_m: np.ndarray | None = None, intrinsics: Intrinsics = KINECT_V2):
         self.cfg = cfg
         self.intrinsics = intrinsics
-        self.bed_from_world = np.zeros(3) if bed_from_world is None else np.asarray(bed_from_world, float)
-        self.world_from_cam = np.stack([pose.world_from_cam(self.bed_from_world) for pose in cfg.poses])
+        self.bed_shift_m = np.zeros(3) if bed_shift_m is None else np.asarray(bed_shift_m, float)
+        self.world_from_cam = np.stack([pose.world_from_cam(self.bed_shift_m) for pose in cfg.poses])
         """(C, 4, 4) true camera poses (ground truth; pipelines use the calibrated estimate)."""
         self.rays = intrinsics.rays()
         self._gl = _Renderer(intrinsics)
@@ -487,9 +487,9 @@ class KinectRig:
         from twin.phantom.state import Mesh
 
         skin = phantom.anatomy.organs["skin"]
-        rig = cls(cfg, skin_faces=skin.faces, bed=phantom.bed(), bed_from_world=phantom.bed_from_world)
+        rig = cls(cfg, skin_faces=skin.faces, bed=phantom.bed(), bed_shift_m=phantom.bed_shift_m)
         try:
-            rig.check_view(Mesh(skin.vertices_m - phantom.bed_from_world, skin.faces))
+            rig.check_view(Mesh(skin.vertices_m - phantom.bed_shift_m, skin.faces))
         except ScenarioError:
             rig.close()
             raise

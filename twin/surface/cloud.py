@@ -46,8 +46,8 @@ class CloudScene:
     """(C, 4, 4) ESTIMATED camera poses (plate calibration, eq. 1-2)."""
     K: np.ndarray
     """(3, 3) depth intrinsics (shared by the units)."""
-    bed_from_world: np.ndarray
-    """(3,) bed frame = world + bed_from_world: the couch top is the bed frame's z = 0."""
+    bed_shift_m: np.ndarray
+    """(3,) bed frame = world + bed_shift_m: the couch top is the bed frame's z = 0."""
 
     def __post_init__(self) -> None:
         poses = np.asarray(self.world_from_cam, float)
@@ -83,7 +83,7 @@ class Cloud:
 
 # --- stage 1: approximate synchronization and fusion (eq. 1-2) ----------------------------------
 
-class PairSynchronizer:
+class FrameSynchronizer:
     """Stage 1, approximate synchronization: each frame of unit 0 is paired with the other
     units' frames nearest to it in time ("simultaneous frames of different cameras were fused
     into one frame"; the paper's units run on two computers, so only approximately).
@@ -269,7 +269,7 @@ def segment(cloud: Cloud, scene: CloudScene, params: SegmentParams = SegmentPara
     """Stage 4: keep the points inside the thoracoabdominal box over the couch (distance
     thresholds) whose color is skin-like (the auxiliary color limit). The paper gives no
     numbers; the box and a red-chromaticity rule are the simplest reading."""
-    p = cloud.points_m + scene.bed_from_world
+    p = cloud.points_m + scene.bed_shift_m
     rgb = cloud.colors.astype(np.int32)
     total = rgb.sum(axis=1)
     keep = ((p[:, 2] >= params.min_height_m) & (p[:, 2] <= params.max_height_m)
@@ -368,7 +368,7 @@ def icp_correction(frames: Sequence[DepthFrame], scene: CloudScene, params: Clou
     ICP turned unit 1 far off a close calibration:
     experiments/results/notes/surface_front_end.md)."""
     cloud = fuse(frames, scene, params.denoise)
-    p = cloud.points_m + scene.bed_from_world
+    p = cloud.points_m + scene.bed_shift_m
     near = ((np.abs(p[:, 0]) <= params.segment.half_width_m + 0.1) & (p[:, 2] > -0.05)
             & (p[:, 1] >= params.segment.y_range_m[0] - 0.1) & (p[:, 1] <= params.segment.y_range_m[1] + 0.1))
     cloud = cloud.select(near)

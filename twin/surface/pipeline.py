@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.surface.cloud import (CloudParams, CloudScene, DepthFrame, ICPParams, PairSynchronizer, frame_set_time_s,
+from twin.surface.cloud import (CloudParams, CloudScene, DepthFrame, ICPParams, FrameSynchronizer, frame_set_time_s,
                                 fuse, icp_correction, mls_smooth, remove_outliers, segment, thin)
 from twin.surface.heightfield import HeightFieldParams, heightfield_grid, heightfield_plane_z
 from twin.surface.voxel import SurfaceInputError, VoxelGrid, voxelize_mesh
@@ -145,7 +145,7 @@ class SurfaceFrontEnd:
 
     def __init__(self, scene: CloudScene, params: FrontEndParams = FrontEndParams()):
         self.scene, self.params = scene, params
-        self.sync = PairSynchronizer(len(scene.world_from_cam))
+        self.sync = FrameSynchronizer(len(scene.world_from_cam))
         self.t_s: list[float] = []
         self.grids: list[VoxelGrid] = []
         self.failed: list[tuple[float, str]] = []
@@ -205,10 +205,10 @@ class SurfaceFrontEnd:
 
 def frames_from_obs(kinect: dict[str, np.ndarray]):
     """The DepthFrames of a run's obs/kinect.npz (`twin run --save-obs`) in arrival order, and
-    the CloudScene minus the couch's place (pass bed_from_world, a scene constant):
+    the CloudScene minus the couch's place (pass bed_shift_m, a scene constant):
 
         obs = dict(np.load("runs/reg/obs/kinect.npz"))
-        front = SurfaceFrontEnd(CloudScene(obs["world_from_cam_est"], obs["K"], bed_from_world))
+        front = SurfaceFrontEnd(CloudScene(obs["world_from_cam_est"], obs["K"], bed_shift_m))
         for frame in frames_from_obs(obs):
             front.push(frame)
         front.finish()

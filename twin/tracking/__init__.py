@@ -12,7 +12,7 @@ The paper's l1 particle filter (Pl1) is out of scope.
 
 Usage, from a notebook::
 
-    pair = XrayPair(P=P, source_m=sources, image_shape=(512, 512))
+    pair = XrayViews(P=P, source_m=sources, image_shape=(512, 512))
     init = InitialTumor(center_m=c0, box_px=boxes)
     result = run_method("3dr", images, pair, init, TrackingParams(), np.random.default_rng(0))
     result.center_m, result.uv_px, result.lost, result.ms_train, result.ms_per_frame
@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.tracking.backproject import XrayPair, ray_midpoint, triangulate
+from twin.tracking.backproject import XrayViews, ray_midpoint, triangulate
 from twin.tracking.baselines import (
     HogParticleFilter,
     OpticalFlowParams,
@@ -75,7 +75,7 @@ class TrackingParams:
                    window=WindowParams(optimal=cfg.optimal_window))
 
 
-METHODS: dict[str, Callable[[XrayPair, TrackingParams], Tracker]] = {
+METHODS: dict[str, Callable[[XrayViews, TrackingParams], Tracker]] = {
     "2dr": lambda pair, p: Regression2DR(pair, p.regression, p.window, p.loss),
     "3dr": lambda pair, p: Regression3DR(pair, p.regression, p.window, p.loss),
     "of": lambda pair, p: OpticalFlowTracker(pair, p.of, p.loss),
@@ -85,14 +85,14 @@ METHODS: dict[str, Callable[[XrayPair, TrackingParams], Tracker]] = {
 """Tracker factories by method name (the names of a scenario's `[tracking] methods`)."""
 
 
-def make_tracker(method: str, pair: XrayPair, params: TrackingParams | None = None) -> Tracker:
+def make_tracker(method: str, pair: XrayViews, params: TrackingParams | None = None) -> Tracker:
     """A fresh tracker for `method` (one of METHODS)."""
     if method not in METHODS:
         raise TrackingInputError(f"unknown tracking method {method!r}; allowed: {', '.join(METHODS)}")
     return METHODS[method](pair, params or TrackingParams())
 
 
-def run_method(method: str, images: np.ndarray, pair: XrayPair, init: InitialTumor,
+def run_method(method: str, images: np.ndarray, pair: XrayViews, init: InitialTumor,
                params: TrackingParams | None = None, rng: np.random.Generator | None = None) -> TrackResult:
     """Train `method` on frame 0 of images (T, 2, H, W) and track the rest."""
     tracker = make_tracker(method, pair, params)
@@ -102,5 +102,5 @@ def run_method(method: str, images: np.ndarray, pair: XrayPair, init: InitialTum
 __all__ = ["METHODS", "Estimate", "HogParticleFilter", "InitialTumor", "LossParams", "OpticalFlowParams",
            "OpticalFlowTracker", "ParticleParams", "Regression2DR", "Regression3DR", "RegressionParams",
            "TemplateParams", "TemplateTracker", "TrackResult", "Tracker", "TrackingInputError", "TrackingParams",
-           "WindowParams", "XrayPair", "make_tracker", "ray_midpoint", "run_method", "track_sequence",
+           "WindowParams", "XrayViews", "make_tracker", "ray_midpoint", "run_method", "track_sequence",
            "triangulate"]

@@ -1,6 +1,6 @@
 """The X-ray pair as the trackers see it, and back-projection of 2D positions (section 2.3 of the X-ray paper).
 
-`XrayPair` holds only what the sensor contract gives: two 3x4 projection matrices P
+`XrayViews` holds only what the sensor contract gives: two 3x4 projection matrices P
 (world m -> detector px, u right, v down, origin at the top-left pixel's corner), the
 two source points and the detector size. It depends on nothing in `twin.sensors`.
 
@@ -21,7 +21,7 @@ from twin.tracking.sequence import TrackingInputError
 
 
 @dataclass(frozen=True)
-class XrayPair:
+class XrayViews:
     """Two X-ray views. View 0 = AP (coronal image), view 1 = lateral (sagittal image)."""
 
     P: np.ndarray
@@ -115,7 +115,7 @@ def ray_midpoint(origins_m: np.ndarray, directions: np.ndarray) -> np.ndarray:
     return 0.5 * ((o1 + s[..., None] * d1) + (o2 + t[..., None] * d2))
 
 
-def triangulate(pair: XrayPair, uv_px: np.ndarray) -> np.ndarray:
+def triangulate(pair: XrayViews, uv_px: np.ndarray) -> np.ndarray:
     """World points (..., 3), m, from one detector point per view uv (..., 2, 2), px: the
     midpoint of the rays from the two sources (section 2.3)."""
     d = pair.directions(uv_px)

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from twin.tracking.backproject import XrayPair, triangulate
+from twin.tracking.backproject import XrayViews, triangulate
 from twin.tracking.failure import LossParams, TemplateProbe, inside_detector, jumped, ray_gap_px
 from twin.tracking.regression import WindowFeatures, projected_window
 from twin.tracking.sequence import Estimate, InitialTumor
@@ -103,7 +103,7 @@ class _BackProjected2D:
 
     name = ""
 
-    def __init__(self, pair: XrayPair, loss: LossParams | None = None):
+    def __init__(self, pair: XrayViews, loss: LossParams | None = None):
         self.pair, self.loss = pair, loss or LossParams()
         self.ms_window = 0.0
         self.center = np.zeros((2, 2))
@@ -138,7 +138,7 @@ class OpticalFlowTracker(_BackProjected2D):
 
     name = "of"
 
-    def __init__(self, pair: XrayPair, params: OpticalFlowParams | None = None, loss: LossParams | None = None):
+    def __init__(self, pair: XrayViews, params: OpticalFlowParams | None = None, loss: LossParams | None = None):
         super().__init__(pair, loss)
         self.params = params or OpticalFlowParams()
         self.previous: list[np.ndarray] = []
@@ -173,7 +173,7 @@ class TemplateTracker(_BackProjected2D):
 
     name = "template"
 
-    def __init__(self, pair: XrayPair, params: TemplateParams | None = None, loss: LossParams | None = None):
+    def __init__(self, pair: XrayViews, params: TemplateParams | None = None, loss: LossParams | None = None):
         super().__init__(pair, loss)
         self.params = params or TemplateParams()
         self.templates: list[np.ndarray] = []
@@ -222,7 +222,7 @@ class HogParticleFilter:
 
     name = "phog"
 
-    def __init__(self, pair: XrayPair, params: ParticleParams | None = None, loss: LossParams | None = None):
+    def __init__(self, pair: XrayViews, params: ParticleParams | None = None, loss: LossParams | None = None):
         self.pair, self.params, self.loss = pair, params or ParticleParams(), loss or LossParams()
         self.ms_window = 0.0
         self.over = False

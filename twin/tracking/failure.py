@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twin.tracking.backproject import XrayPair
+from twin.tracking.backproject import XrayViews
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -90,9 +90,9 @@ def inside_detector(corners_px: np.ndarray, image_shape: tuple[int, int]) -> boo
                 and np.all((c[..., 0] >= 0) & (c[..., 0] <= W) & (c[..., 1] >= 0) & (c[..., 1] <= H)))
 
 
-def ray_gap_px(pair: XrayPair, uv_px: np.ndarray, point_m: np.ndarray) -> float:
+def ray_gap_px(pair: XrayViews, uv_px: np.ndarray, point_m: np.ndarray) -> float:
     """Rule 2: distance between the rays from the two sources through uv_px (2, 2) px, in
-    detector pixels at point_m (3,) (the back-projected estimate; `XrayPair.pixel_size_m`)."""
+    detector pixels at point_m (3,) (the back-projected estimate; `XrayViews.pixel_size_m`)."""
     d = pair.directions(uv_px)
     normal = np.cross(d[0], d[1])
     gap_m = abs(float(np.dot(pair.source_m[0] - pair.source_m[1], normal))) / max(float(np.linalg.norm(normal)), 1e-12)

@@ -67,7 +67,7 @@ import numpy as np
 import scipy.linalg
 
 from twin.tracking import lie
-from twin.tracking.backproject import XrayPair, triangulate
+from twin.tracking.backproject import XrayViews, triangulate
 from twin.tracking.failure import FeatureNovelty, LossParams, inside_detector, jumped, probe_offsets, ray_gap_px
 from twin.tracking.hog import HogNorm, hog
 from twin.tracking.layers import split_layers
@@ -157,7 +157,7 @@ class ViewWindow:
         return self.pre @ frames @ self.post
 
 
-def projected_window(pair: XrayPair, view: int, M0: np.ndarray, size_px: np.ndarray,
+def projected_window(pair: XrayViews, view: int, M0: np.ndarray, size_px: np.ndarray,
                      grid: tuple[int, int]) -> ViewWindow:
     """The 3DR window of one view (section 2.2: "we project dM_i^* on the orthogonal X-ray
     image planes"): the planar patch c + x a + y b of the 3D object (x, y in [-1/2, 1/2]),
@@ -335,7 +335,7 @@ def _planar_frame(center_px: np.ndarray, size_px: np.ndarray) -> np.ndarray:
     return np.array([[size_px[0], 0.0, center_px[0]], [0.0, size_px[1], center_px[1]], [0.0, 0.0, 1.0]])
 
 
-def _view_scales(pair: XrayPair, images: np.ndarray, init: InitialTumor, window: WindowParams,
+def _view_scales(pair: XrayViews, images: np.ndarray, init: InitialTumor, window: WindowParams,
                  n_views_per_model: int, params: RegressionParams) -> np.ndarray:
     """(2,) optimal window side scale of each view (section 2.4), 1 when selection is off."""
     if not window.optimal:
@@ -370,7 +370,7 @@ _OVER = Estimate(np.full(3, np.nan), np.full((2, 2), np.nan), True)
 class _RegressionTracker:
     """What 2DR and 3DR share: their parameters, state flags and the section 2.4 window step."""
 
-    def __init__(self, pair: XrayPair, regression: RegressionParams | None = None,
+    def __init__(self, pair: XrayViews, regression: RegressionParams | None = None,
                  window: WindowParams | None = None, loss: LossParams | None = None):
         self.pair = pair
         self.params = regression or RegressionParams()
@@ -401,7 +401,7 @@ class Regression2DR(_RegressionTracker):
 
     name = "2dr"
 
-    def __init__(self, pair: XrayPair, regression: RegressionParams | None = None,
+    def __init__(self, pair: XrayViews, regression: RegressionParams | None = None,
                  window: WindowParams | None = None, loss: LossParams | None = None):
         super().__init__(pair, regression, window, loss)
         self.models: list[LieRegression] = []
@@ -470,7 +470,7 @@ class Regression3DR(_RegressionTracker):
 
     name = "3dr"
 
-    def __init__(self, pair: XrayPair, regression: RegressionParams | None = None,
+    def __init__(self, pair: XrayViews, regression: RegressionParams | None = None,
                  window: WindowParams | None = None, loss: LossParams | None = None):
         super().__init__(pair, regression, window, loss)
         self.model: LieRegression | None = None

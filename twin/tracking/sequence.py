@@ -1,7 +1,7 @@
 """What a tracker consumes and produces, and the loop that runs one over a sequence.
 
 Input contract (from the X-ray sensor): images (T, 2, H, W) float32 or uint8 (view 0 = AP,
-view 1 = lateral); an `XrayPair` (P, source_m, image shape); the tumor at t = 0, known
+view 1 = lateral); an `XrayViews` (P, source_m, image shape); the tumor at t = 0, known
 (the paper: "the initial tumor position is given (by table alignment, etc)", section
 2.1): its 3D center and its bounding box in each view, `InitialTumor`.
 
@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
-    from twin.tracking.backproject import XrayPair
+    from twin.tracking.backproject import XrayViews
 
 VIEWS = ("ap", "lateral")
 MIN_WINDOW_PX = 5
@@ -109,7 +109,7 @@ class Tracker(Protocol):
         """Estimate the tumor in the next pair (2, H, W) float32."""
 
 
-def check_images(images: np.ndarray, pair: XrayPair | None = None) -> np.ndarray:
+def check_images(images: np.ndarray, pair: XrayViews | None = None) -> np.ndarray:
     """Validate a sequence (T, 2, H, W) and return it unchanged (the loop converts frames
     to float32 one at a time: a 900-frame 512 px uint8 sequence stays 470 MB, not 1.9 GB)."""
     a = np.asarray(images)
@@ -133,7 +133,7 @@ def check_images(images: np.ndarray, pair: XrayPair | None = None) -> np.ndarray
     return a
 
 
-def check_initial(pair: XrayPair, init: InitialTumor) -> None:
+def check_initial(pair: XrayViews, init: InitialTumor) -> None:
     """The initial boxes must lie on the detectors, hold one HOG cell, and contain the
     projection of the initial center."""
     H, W = pair.image_shape
@@ -152,7 +152,7 @@ def check_initial(pair: XrayPair, init: InitialTumor) -> None:
                                      f"view {name}, outside its box {box}; the box must contain the center")
 
 
-def track_sequence(tracker: Tracker, images: np.ndarray, pair: XrayPair, init: InitialTumor,
+def track_sequence(tracker: Tracker, images: np.ndarray, pair: XrayViews, init: InitialTumor,
                    rng: np.random.Generator) -> TrackResult:
     """Train `tracker` on frame 0 of images (T, 2, H, W) and track frames 1..T-1."""
     frames = check_images(images, pair)

@@ -23,12 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twin.tracking.backproject import XrayPair
+from twin.tracking.backproject import XrayViews
 from twin.tracking.sequence import InitialTumor
 
 
 def pinhole_pair(size_px: int = 512, sad_m: float = 1.0, sdd_m: float = 1.5, detector_m: float = 0.4,
-                 lateral_from: float = -1.0) -> XrayPair:
+                 lateral_from: float = -1.0) -> XrayViews:
     """The orthogonal pair of the default geometry as P (2, 3, 4) and sources (2, 3).
 
     lateral_from: -1 puts the lateral source on -x (patient right), +1 on +x.
@@ -44,7 +44,7 @@ def pinhole_pair(size_px: int = 512, sad_m: float = 1.0, sdd_m: float = 1.5, det
         s = sad_m * toward_source
         Ps.append(K @ np.c_[R, -R @ s])
         sources.append(s)
-    return XrayPair(P=np.stack(Ps), source_m=np.stack(sources), image_shape=(size_px, size_px))
+    return XrayViews(P=np.stack(Ps), source_m=np.stack(sources), image_shape=(size_px, size_px))
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ def _disk(image: np.ndarray, uv: np.ndarray, radius_px: float, gray: float) -> N
     image[i0:i1, j0:j1] += gray * np.sqrt(np.clip(1.0 - rho2, 0.0, None))
 
 
-def _pixel_sizes(pair: XrayPair, points_m: np.ndarray) -> np.ndarray:
+def _pixel_sizes(pair: XrayViews, points_m: np.ndarray) -> np.ndarray:
     """(N, 2) size of a pixel at each point's depth, m: proportional to the depth along the
     central ray, for views aimed at the origin (as `pinhole_pair`'s)."""
     ref = pair.pixel_size_m(np.zeros(3))
@@ -140,7 +140,7 @@ def _pixel_sizes(pair: XrayPair, points_m: np.ndarray) -> np.ndarray:
     return ref * depth / depth0
 
 
-def render_background(pair: XrayPair, scene: BlobScene, shift_m: np.ndarray | None = None) -> np.ndarray:
+def render_background(pair: XrayViews, scene: BlobScene, shift_m: np.ndarray | None = None) -> np.ndarray:
     """(2, H, W) float32 anatomy part of both views, the anatomy translated by shift_m (3,),
     world m (None: at rest)."""
     out = np.full((2,) + pair.image_shape, scene.base_gray, np.float64)
@@ -152,7 +152,7 @@ def render_background(pair: XrayPair, scene: BlobScene, shift_m: np.ndarray | No
     return out.astype(np.float32)
 
 
-def render(pair: XrayPair, scene: BlobScene, center_m: np.ndarray, background: np.ndarray | None = None,
+def render(pair: XrayViews, scene: BlobScene, center_m: np.ndarray, background: np.ndarray | None = None,
            rng: np.random.Generator | None = None, noise_gray: float = 0.0) -> np.ndarray:
     """(2, H, W) float32 views of the scene with the tumor centred at center_m (3,), world m.
 
@@ -173,7 +173,7 @@ def render(pair: XrayPair, scene: BlobScene, center_m: np.ndarray, background: n
     return np.clip(img, 0.0, 255.0).astype(np.float32)
 
 
-def render_sequence(pair: XrayPair, scene: BlobScene, centers_m: np.ndarray,
+def render_sequence(pair: XrayViews, scene: BlobScene, centers_m: np.ndarray,
                     rng: np.random.Generator | None = None, noise_gray: float = 0.0,
                     anatomy_fraction: float = 0.0) -> np.ndarray:
     """(T, 2, H, W) float32 sequence with the tumor at centers_m (T, 3).
@@ -202,7 +202,7 @@ def breathing_centers(n_frames: int, rate_hz: float = 5.0, period_s: float = 4.0
     return np.asarray(rest_m, float) + shape[:, None] * amp
 
 
-def initial_tumor(pair: XrayPair, scene: BlobScene, center_m: np.ndarray) -> InitialTumor:
+def initial_tumor(pair: XrayViews, scene: BlobScene, center_m: np.ndarray) -> InitialTumor:
     """The known tumor at t = 0: its center and the projected bounding box of its sphere."""
     center = np.asarray(center_m, float)
     uv = pair.project(center)

@@ -1,6 +1,6 @@
 """The kV X-ray pair as a sensor: render a PhantomState, corrupt, and project the truth.
 
-    pair = XrayPair.for_phantom(cfg, phantom)          # or XrayPair(cfg, contrast, bed)
+    pair = XrayPair.from_phantom(cfg, phantom)          # or XrayPair(cfg, contrast, bed)
     clean = pair.render_clean(state)                   # exact line integrals, both views
     frame = pair.corrupt(clean, rng)                   # what a tracker sees
     truth = pair.truth(state, clean)                   # projected tumor center, box, mask
@@ -86,7 +86,7 @@ class XrayPair:
         self._tumor_parent: str | None = None
 
     @classmethod
-    def for_phantom(cls, cfg: XrayConfig, phantom) -> XrayPair:
+    def from_phantom(cls, cfg: XrayConfig, phantom) -> XrayPair:
         """The pair for a twin.phantom.Phantom: its tumor contrast and its couch."""
         return cls(cfg, phantom.scenario.tumor.contrast, phantom.bed())
 
