@@ -134,9 +134,9 @@ def test_depth_of_a_tilted_plane_is_analytic():
     mesh = plane_mesh(point, normal)
     cfg = KinectConfig(noise=False, poses=(world_pose([0.0, 0.0, 1.2], [0.0, 0.0, 0.0]),), offset_ms=(0.0,))
     with KinectRig(cfg, skin_faces=mesh.faces) as rig:
-        frame = rig.render(fake_state(mesh), 0)
+        frame, truth = rig.render(fake_state(mesh), 0)
         expected = analytic_depth(rig.world_from_cam[0], point, normal)
-    seen = frame.label == LABEL_SKIN
+    seen = truth.label == LABEL_SKIN
     assert seen.mean() > 0.99
     error_mm = np.abs(frame.depth_m[seen] - expected[seen]) * 1000
     assert error_mm.max() < 0.1
@@ -144,7 +144,7 @@ def test_depth_of_a_tilted_plane_is_analytic():
     # incidence: the plane's normal against each ray, analytic
     rays = K.rays().astype(np.float64) @ rig.world_from_cam[0][:3, :3].T
     cos = np.abs(rays @ normal) / np.linalg.norm(rays, axis=2)
-    assert np.abs(frame.cos_incidence[seen] - cos[seen]).max() < 1e-3
+    assert np.abs(truth.cos_incidence[seen] - cos[seen]).max() < 1e-3
 
 
 def test_clean_points_lie_on_the_true_skin(phantom_rig, state):
@@ -154,16 +154,17 @@ def test_clean_points_lie_on_the_true_skin(phantom_rig, state):
     skin.add_triangles(o3d.core.Tensor(state.skin.vertices_m.astype(np.float32)),
                        o3d.core.Tensor(state.skin.faces.astype(np.uint32)))
     for camera in range(phantom_rig.n_cameras):
-        frame = phantom_rig.render(state, camera)
+        frame, truth = phantom_rig.render(state, camera)
         assert frame.t_s == state.t_s and frame.camera == camera and not frame.corrupted
+        assert (truth.t_s, truth.camera) == (frame.t_s, frame.camera)
         points, _ = depth_to_points(frame.depth_m, K, phantom_rig.world_from_cam[camera],
-                                    mask=frame.label == LABEL_SKIN)
+                                    mask=truth.label == LABEL_SKIN)
         assert len(points) > 15000
         # Exact point-to-triangle distance (float32 points ~1 m from the origin: ~0.1 um rounding).
         distance = skin.compute_distance(o3d.core.Tensor(points[::6].astype(np.float32))).numpy()
         assert np.percentile(distance, 99) * 1000 < 0.5
     # the surface pipeline's fusion of the pair: one point per valid pixel of either unit
-    frames = [phantom_rig.render(state, c) for c in range(phantom_rig.n_cameras)]
+    frames = [phantom_rig.render(state, c)[0] for c in range(phantom_rig.n_cameras)]
     scene = CloudScene(world_from_cam=phantom_rig.world_from_cam, K=K.K, bed_shift_m=np.zeros(3))
     cloud = fuse([DepthFrame(f.t_s, f.camera, f.depth_m, f.color) for f in frames], scene)
     assert len(cloud.points_m) == len(cloud.colors) == len(cloud.camera) == sum(int((f.depth_m > 0).sum())
@@ -183,7 +184,7 @@ def test_the_pair_sees_the_anterior_and_lateral_surface(phantom, phantom_rig, st
         & (np.abs(y_bed) < torso.length_m / 2 - 0.03)
     seen = np.zeros(len(normals), bool)
     for camera in range(phantom_rig.n_cameras):
-        frame = phantom_rig.render(state, camera)
+        frame, _ = phantom_rig.render(state, camera)
         cam_from_world = np.linalg.inv(phantom_rig.world_from_cam[camera])
         p = state.skin.vertices_m @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
         uv = np.rint(K.project(p)).astype(int)
@@ -195,9 +196,9 @@ def test_the_pair_sees_the_anterior_and_lateral_surface(phantom, phantom_rig, st
 
 
 def test_color_separates_skin_bed_and_markers(phantom_rig, state):
-    frame = phantom_rig.render(state, 0)
+    frame, truth = phantom_rig.render(state, 0)
     markers = marker_mask(frame.color)
-    labels = frame.label
+    labels = truth.label
     assert np.array_equal(markers, labels >= LABEL_MARKER0)   # the chromaticity threshold of the pipeline
     rgb = frame.color.astype(int)
     skin, bed = labels == LABEL_SKIN, labels == LABEL_BED
@@ -209,12 +210,12 @@ def test_color_separates_skin_bed_and_markers(phantom_rig, state):
 
     plate = ChessboardPlate.from_config(KinectConfig(), phantom_rig.bed_shift_m)
     spheres = plate.corners_world()[[0, 20, 40]] + [0.0, 0.0, 0.00575]
-    capture = phantom_rig.render_scene(1, t_s=0.0, plate=plate.surface(), marker_centers_m=spheres,
-                                       marker_radius_m=0.00575)
-    assert (capture.label == LABEL_PLATE).sum() > 5000
+    capture, capture_truth = phantom_rig.render_scene(1, t_s=0.0, plate=plate.surface(), marker_centers_m=spheres,
+                                                      marker_radius_m=0.00575)
+    assert (capture_truth.label == LABEL_PLATE).sum() > 5000
     # the plate capture box-filters each pixel, so pixels on a border mix two colors: classify
     # the pixels two or more away from any border
-    lab = capture.label.astype(int)
+    lab = capture_truth.label.astype(int)
     border = np.zeros(lab.shape, bool)
     border[:, 1:] |= lab[:, 1:] != lab[:, :-1]
     border[1:] |= lab[1:] != lab[:-1]
@@ -237,7 +238,7 @@ def _plane_frame(z_m: float, tilt_deg: float = 0.0, effects=("axial",)):
     cfg = KinectConfig(noise=True, effects=effects, poses=(world_pose([0.0, 0.0, z_m], [0.0, 0.0, 0.0]),),
                        offset_ms=(0.0,))
     rig = KinectRig(cfg, skin_faces=mesh.faces)
-    return rig, rig.render(fake_state(mesh), 0)
+    return rig, rig.render(fake_state(mesh), 0)   # (frame, truth)
 
 
 @pytest.mark.parametrize("z_m", [1.0, 2.5])
@@ -245,12 +246,12 @@ def test_axial_noise_matches_the_model_sigma(z_m):
     """Fronto-parallel plane, axial noise only: the per-pixel deviations have the model's sigma
     (Fankhauser et al. 2015: 1.3 mm at 1 m, 2.1 mm at 2.5 m) within 10 %. With ~2e5 pixels
     the sampling error of a standard deviation is 1 / sqrt(2N) = 0.2 %."""
-    rig, clean = _plane_frame(z_m)
+    rig, (clean, truth) = _plane_frame(z_m)
     with rig:
-        noisy = rig.corrupt(clean, np.random.default_rng(1))
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(1))
     valid = clean.depth_m > 0
     deviation = (noisy.depth_m - clean.depth_m)[valid]
-    theta = np.arccos(clean.cos_incidence[valid])
+    theta = np.arccos(truth.cos_incidence[valid])
     model = tof_noise.axial_sigma_m(clean.depth_m[valid], theta)
     assert np.std(deviation / model) == pytest.approx(1.0, rel=0.1)
     center = np.abs(theta) < np.radians(10)                   # theta term < 0.3 % there
@@ -261,10 +262,10 @@ def test_axial_noise_matches_the_model_sigma(z_m):
 
 def test_axial_noise_grows_with_incidence():
     """Plane tilted 60 deg at 1 m: sigma = 1.3 + 0.1 (pi/3)^2 / (pi/6)^2 = 1.7 mm (model), within 10 %."""
-    rig, clean = _plane_frame(1.0, tilt_deg=60.0)
+    rig, (clean, truth) = _plane_frame(1.0, tilt_deg=60.0)
     with rig:
-        noisy = rig.corrupt(clean, np.random.default_rng(2))
-    theta = np.arccos(clean.cos_incidence)
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(2))
+    theta = np.arccos(truth.cos_incidence)
     ring = (clean.depth_m > 0) & (np.abs(theta - np.radians(60)) < np.radians(1.0))
     z = clean.depth_m[ring]
     model = tof_noise.axial_sigma_m(z, theta[ring])
@@ -273,22 +274,22 @@ def test_axial_noise_grows_with_incidence():
 
 
 def test_depth_is_quantized_to_millimetres():
-    rig, clean = _plane_frame(1.3, tilt_deg=20.0, effects=("axial", "quantize"))
+    rig, (clean, truth) = _plane_frame(1.3, tilt_deg=20.0, effects=("axial", "quantize"))
     with rig:
-        noisy = rig.corrupt(clean, np.random.default_rng(3))
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(3))
     mm = noisy.depth_m[noisy.depth_m > 0].astype(np.float64) * 1000
     assert np.abs(mm - np.rint(mm)).max() < 1e-3             # float32 of whole mm: < 1 um off
 
 
 def test_out_of_range_and_grazing_pixels_are_invalid():
-    rig, clean = _plane_frame(4.8, effects=("invalid",))      # beyond the 4.5 m range
+    rig, (clean, truth) = _plane_frame(4.8, effects=("invalid",))      # beyond the 4.5 m range
     with rig:
         assert (clean.depth_m > 0).mean() > 0.99
-        assert (rig.corrupt(clean, np.random.default_rng(0)).depth_m == 0).all()
-    rig, clean = _plane_frame(1.0, tilt_deg=70.0, effects=("invalid",))
+        assert (rig.corrupt(clean, truth, np.random.default_rng(0)).depth_m == 0).all()
+    rig, (clean, truth) = _plane_frame(1.0, tilt_deg=70.0, effects=("invalid",))
     with rig:
-        noisy = rig.corrupt(clean, np.random.default_rng(0))
-    theta = np.degrees(np.arccos(clean.cos_incidence))
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(0))
+    theta = np.degrees(np.arccos(truth.cos_incidence))
     valid = clean.depth_m > 0
     grazing = valid & (theta > tof_noise.MAX_INCIDENCE_DEG + 0.5)
     lo, hi = tof_noise.RANGE_M
@@ -307,13 +308,13 @@ def _step_scene(effects):
     cfg = KinectConfig(noise=True, effects=effects, poses=(world_pose([0.0, 0.0, 1.5], [0.0, 0.0, 0.0]),),
                        offset_ms=(0.0,))
     rig = KinectRig(cfg, skin_faces=mesh.faces)
-    return rig, rig.render(fake_state(mesh), 0)
+    return rig, rig.render(fake_state(mesh), 0)   # (frame, truth)
 
 
 def test_flying_pixels_sit_between_the_surfaces_of_a_step():
-    rig, clean = _step_scene(("flying_pixels",))
+    rig, (clean, truth) = _step_scene(("flying_pixels",))
     with rig:
-        noisy = rig.corrupt(clean, np.random.default_rng(4))
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(4))
     edge, _ = tof_noise.edges(clean.depth_m)
     changed = noisy.depth_m != clean.depth_m
     assert changed.any() and not (changed & ~edge).any()                 # only on the discontinuity
@@ -324,9 +325,9 @@ def test_flying_pixels_sit_between_the_surfaces_of_a_step():
 
 
 def test_lateral_jitter_moves_edges_only_and_the_color_follows():
-    rig, clean = _step_scene(("lateral",))
+    rig, (clean, truth) = _step_scene(("lateral",))
     with rig:
-        noisy = rig.corrupt(clean, np.random.default_rng(5))
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(5))
     changed = noisy.depth_m != clean.depth_m
     edge, _ = tof_noise.edges(clean.depth_m)
     near_edge = tof_noise._dilate(edge, tof_noise.LATERAL_BAND_PX)
@@ -343,12 +344,11 @@ def test_interference_adds_noise_where_both_units_light_the_surface():
     poses = (world_pose([0.0, 0.0, 1.2], [0.0, 0.0, 0.0]), world_pose([0.9, 0.0, 1.2], [0.9, 0.0, 0.0]))
     cfg = KinectConfig(noise=True, effects=("axial", "interference"), poses=poses, offset_ms=(0.0, 0.0))
     with KinectRig(cfg, skin_faces=wall.faces) as rig:
-        frames = [rig.render(fake_state(wall), c) for c in range(2)]
-        noisy = rig.corrupt(frames[0], np.random.default_rng(6), others=[frames[1]])
-        lit = tof_noise.overlap_mask(frames[0].depth_m, rig.rays, rig.world_from_cam[0], K.K,
-                                     [tof_noise.Illuminator(rig.world_from_cam[1], frames[1].depth_m)])
-    clean = frames[0]
-    model = tof_noise.axial_sigma_m(clean.depth_m, np.arccos(clean.cos_incidence))
+        (clean, truth), (other, _) = [rig.render(fake_state(wall), c) for c in range(2)]
+        noisy = rig.corrupt(clean, truth, np.random.default_rng(6), others=[other])
+        lit = tof_noise.overlap_mask(clean.depth_m, rig.rays, rig.world_from_cam[0], K.K,
+                                     [tof_noise.Illuminator(rig.world_from_cam[1], other.depth_m)])
+    model = tof_noise.axial_sigma_m(clean.depth_m, np.arccos(truth.cos_incidence))
     ratio = (noisy.depth_m - clean.depth_m) / np.where(clean.depth_m > 0, model, 1.0)
     # the second unit sees x > 0.9 - 0.84 = 0.06 m of the wall: the right part of camera 0's image
     assert 0.2 < lit[clean.depth_m > 0].mean() < 0.8
@@ -369,8 +369,8 @@ def test_multipath_biases_a_concave_corner_and_not_a_plane():
     cfg = KinectConfig(noise=True, effects=("multipath",), poses=(world_pose([0.5, 0.0, 0.8], [-0.3, 0.0, 0.0],
                                                                            up=(0.0, 0.0, 1.0)),), offset_ms=(0.0,))
     with KinectRig(cfg, skin_faces=corner.faces) as rig:
-        clean = rig.render(fake_state(corner), 0)
-        bias = rig.corrupt(clean, np.random.default_rng(0)).depth_m - clean.depth_m
+        clean, truth = rig.render(fake_state(corner), 0)
+        bias = rig.corrupt(clean, truth, np.random.default_rng(0)).depth_m - clean.depth_m
         points, vu = depth_to_points(clean.depth_m, K, rig.world_from_cam[0])
     to_corner = np.hypot(points[:, 0] + 0.3, points[:, 2])     # distance to the corner line x = -0.3, z = 0
     b = bias[vu[:, 0], vu[:, 1]] * 1000
@@ -378,22 +378,26 @@ def test_multipath_biases_a_concave_corner_and_not_a_plane():
     assert np.median(near) > 1.0                               # mm
     assert np.median(near) > 1.5 * np.median(far)
     assert b.min() > -0.5 and b.max() < 50.0                   # a corner biases ToF by mm to cm
-    rig, flat = _plane_frame(1.0, effects=("multipath",))
+    rig, (flat, flat_truth) = _plane_frame(1.0, effects=("multipath",))
     with rig:
-        assert np.abs(rig.corrupt(flat, np.random.default_rng(0)).depth_m - flat.depth_m).max() < 1e-6
+        assert np.abs(rig.corrupt(flat, flat_truth, np.random.default_rng(0)).depth_m - flat.depth_m).max() < 1e-6
 
 
 def test_corrupt_is_deterministic_and_leaves_the_clean_frame(phantom_rig, state):
-    clean = [phantom_rig.render(state, c) for c in range(2)]
+    rendered = [phantom_rig.render(state, c) for c in range(2)]
+    clean = [f for f, _ in rendered]
+    truth = rendered[0][1]
     before = clean[0].depth_m.copy()
-    a = phantom_rig.corrupt(clean[0], np.random.default_rng(9), others=[clean[1]])
-    b = phantom_rig.corrupt(clean[0], np.random.default_rng(9), others=[clean[1]])
+    a = phantom_rig.corrupt(clean[0], truth, np.random.default_rng(9), others=[clean[1]])
+    b = phantom_rig.corrupt(clean[0], truth, np.random.default_rng(9), others=[clean[1]])
     assert np.array_equal(a.depth_m, b.depth_m) and np.array_equal(a.color, b.color)
     assert np.array_equal(clean[0].depth_m, before) and a.corrupted and not clean[0].corrupted
     assert not np.array_equal(a.depth_m, clean[0].depth_m)
     assert a.depth_m.dtype == np.float32 and np.isfinite(a.depth_m).all() and (a.depth_m >= 0).all()
     with pytest.raises(ValueError, match="already corrupted"):
-        phantom_rig.corrupt(a, np.random.default_rng(0))
+        phantom_rig.corrupt(a, truth, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="pass the truth that render returned with it"):
+        phantom_rig.corrupt(clean[1], truth, np.random.default_rng(0))   # unit 0's truth for unit 1's frame
 
 
 # --- timing --------------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ def bench_kinect(frames: int = 60) -> dict:
     rig = KinectRig.from_phantom(KinectConfig(), phantom)
     rngs = [np.random.default_rng(1), np.random.default_rng(2)]
     for c in (0, 1):
-        rig.corrupt(rig.render(states[0], c), rngs[c])
+        rig.corrupt(*rig.render(states[0], c), rngs[c])
     states = states[1:]
     reference_ms = reference_numpy_ms()
 
@@ -43,9 +43,9 @@ def bench_kinect(frames: int = 60) -> dict:
         times = []
         for s in states:
             started = time.perf_counter()
-            frames_ = [rig.render(s, c) for c in (0, 1)]
+            rendered = [rig.render(s, c) for c in (0, 1)]
             for c in (0, 1):
-                rig.corrupt(frames_[c], rngs[c], others=[frames_[1 - c]])
+                rig.corrupt(*rendered[c], rngs[c], others=[rendered[1 - c][0]])
             times.append(time.perf_counter() - started)
         return np.array(times) * 1e3
 
@@ -55,8 +55,8 @@ def bench_kinect(frames: int = 60) -> dict:
             pending = []
             started = time.perf_counter()
             for s in states:
-                frames_ = [rig.render(s, c) for c in (0, 1)]
-                pending += [worker.submit(rig.corrupt, frames_[c], rngs[c], [frames_[1 - c]]) for c in (0, 1)]
+                rendered = [rig.render(s, c) for c in (0, 1)]
+                pending += [worker.submit(rig.corrupt, *rendered[c], rngs[c], [rendered[1 - c][0]]) for c in (0, 1)]
             for p in pending:
                 p.result()
             return (time.perf_counter() - started) / len(states) * 1e3

@@ -274,9 +274,9 @@ def calibrate_rig(rig: KinectRig, plate: ChessboardPlate, rng: np.random.Generat
     for camera in range(rig.n_cameras):
         colors = []
         for _ in range(n_frames if rig.cfg.noise else 1):
-            frame = rig.render_scene(camera, t_s=t_s, plate=surface)
+            frame, truth = rig.render_scene(camera, t_s=t_s, plate=surface)
             if rig.cfg.noise:
-                frame = rig.corrupt(frame, rng, others=[])
+                frame = rig.corrupt(frame, truth, rng, others=[])
             colors.append(frame.color)
         results.append(calibrate_camera(colors, camera, plate, rig.intrinsics))
     return results

@@ -224,14 +224,16 @@ def _placement_capture(rig: KinectRig, tracker: MarkerTracker, centers_world: np
                        skin_vertices_m: np.ndarray | None, skin: Mesh | None, world_from_cam_est: np.ndarray,
                        rng: np.random.Generator, t_s: float, n_frames: int, n_samples: int
                        ) -> tuple[list[SphereFit], np.ndarray]:
-    frames = []
+    rendered = []
     for camera in range(rig.n_cameras):
         for _ in range(n_frames if rig.cfg.noise else 1):
-            frames.append(rig.render_scene(camera, t_s=t_s, skin_vertices_m=skin_vertices_m,
-                                           marker_centers_m=centers_world, marker_radius_m=radius_m))
+            rendered.append(rig.render_scene(camera, t_s=t_s, skin_vertices_m=skin_vertices_m,
+                                             marker_centers_m=centers_world, marker_radius_m=radius_m))
+    frames = [f for f, _ in rendered]
     if rig.cfg.noise:
         clean = {f.camera: f for f in frames}
-        frames = [rig.corrupt(f, rng, others=[g for c, g in clean.items() if c != f.camera]) for f in frames]
+        frames = [rig.corrupt(f, truth, rng, others=[g for c, g in clean.items() if c != f.camera])
+                  for f, truth in rendered]
     fits = cloud_marker_centers(frames, world_from_cam_est, rig, radius_m)
     clean_sample = tracker.measure(t_s, centers_world, skin)
     samples = [tracker.corrupt(clean_sample, rng).centers_tracker_m for _ in range(n_samples)]
@@ -303,9 +305,10 @@ def capture_cross_calibration(cal: CrossCalibration, rig: KinectRig, tracker: Ma
     """
     mapped, samples = [], []
     for state in states:
-        clean = [rig.render(state, c) for c in range(rig.n_cameras)]
-        frames = [rig.corrupt(f, rng, others=[g for g in clean if g.camera != f.camera]) for f in clean] \
-            if rig.cfg.noise else clean
+        rendered = [rig.render(state, c) for c in range(rig.n_cameras)]
+        clean = [f for f, _ in rendered]
+        frames = [rig.corrupt(f, truth, rng, others=[g for g in clean if g.camera != f.camera])
+                  for f, truth in rendered] if rig.cfg.noise else clean
         fits = cloud_marker_centers(frames, world_from_cam_est, rig, state.marker_radius_m)
         samples.append(tracker.capture(state, rng).centers_tracker_m)
         # one center at a time, as the score has always been computed (same rounding)

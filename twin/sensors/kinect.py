@@ -22,15 +22,23 @@ renderer's camera pose is world_from_cam @ CV_FROM_GL. Pixels and projection are
 twin.camera's (centers at integers, u = fx x/z + cx, v = fy y/z + cy). Depth is metric
 z-depth along the optical axis, float32, 0 where nothing (or nothing valid) is seen.
 
-The clean frame is the ideal sensor (exact depth, no range limits); `KinectRig.corrupt`
-applies the device's imperfections (twin.sensors.tof_noise) with an explicit Generator.
+Observation and truth are kept apart (as twin.sensors.xray's XrayFrame and XrayTruth):
+`KinectRig.render` gives the clean `KinectFrame` (the ideal sensor: exact depth, no range
+limits; t_s, depth, color: all a pipeline may read) and its `KinectTruth` (what each pixel
+sees and its incidence angle: model knowledge, never in a pipeline's hands). `KinectRig.corrupt`
+applies the device's imperfections (twin.sensors.tof_noise) to the frame with an explicit
+Generator, taking the truth as the corruption's input (per-material infrared reflectance,
+angle-dependent noise, multipath); `capture` does both and returns the observation only.
 
 Use in a run (the phantom's time only moves forward, so sensors are rendered in time order):
 
     rig = KinectRig.from_phantom(cfg, phantom)              # ScenarioError if a unit sees no skin
     times = frame_times(cfg, duration_s, rng_clock)         # (C, T)
     for t, camera, k in schedule(times):
-        frame = rig.capture(phantom.state_at(t), camera, rng[camera])   # render + corrupt
+        frame = rig.capture(phantom.state_at(t), camera, rng[camera])   # render + corrupt: a KinectFrame
+
+    clean, truth = rig.render(state, camera)                # or the two steps apart
+    frame = rig.corrupt(clean, truth, rng[camera])          # the truth is the corruption's input only
 
 `KinectConfig` (with `LookAt`) is the scenario's [kinect] table; twin.config imports it
 (this module stays light at import: pyrender, OpenCV and trimesh load on first use).
@@ -220,7 +228,8 @@ calibration accuracy: experiments/results/notes/sensors_and_recording.md)."""
 
 @dataclass(frozen=True)
 class KinectFrame:
-    """One frame of one unit. Clean from `render`, device-like after `corrupt`."""
+    """One frame of one unit as the device gives it: what a pipeline may read. Clean from
+    `render`, device-like after `corrupt`."""
 
     t_s: float
     """Timestamp, s: the state was rendered at this time."""
@@ -230,12 +239,23 @@ class KinectFrame:
     """(H, W) float32 metric z-depth, 0 where invalid."""
     color: np.ndarray
     """(H, W, 3) uint8 RGB, registered to the depth image."""
-    label: np.ndarray
-    """(H, W) uint8 ground truth: what each pixel's center ray hits (LABEL_*); not for pipelines."""
-    cos_incidence: np.ndarray
-    """(H, W) float32 ground truth: cosine between the ray and the surface normal (clean), 0 where nothing."""
     corrupted: bool = False
     """True once `corrupt` has applied the device's imperfections."""
+
+
+@dataclass(frozen=True)
+class KinectTruth:
+    """Exact ground truth of one frame, from the model: the corruption's input and the tests'
+    reference, never a pipeline's."""
+
+    t_s: float
+    """Timestamp, s: that of its frame."""
+    camera: int
+    """Index of the unit in the rig: that of its frame."""
+    label: np.ndarray
+    """(H, W) uint8: what each pixel's center ray hits (LABEL_*), LABEL_NONE where nothing."""
+    cos_incidence: np.ndarray
+    """(H, W) float32: cosine between the ray and the surface normal (clean depth), 0 where nothing."""
 
 
 class TexturedSurface(Protocol):
@@ -577,15 +597,16 @@ class KinectRig:
 
     # -- rendering
 
-    def render(self, state: PhantomState, camera: int) -> KinectFrame:
-        """Clean frame of unit `camera` at state.t_s: skin, couch and the state's marker spheres."""
+    def render(self, state: PhantomState, camera: int) -> tuple[KinectFrame, KinectTruth]:
+        """Clean frame of unit `camera` at state.t_s and its truth: skin, couch and the state's marker spheres."""
         return self.render_scene(camera, t_s=state.t_s, skin_vertices_m=state.skin.vertices_m,
                                  marker_centers_m=state.marker_centers_m, marker_radius_m=state.marker_radius_m)
 
     def render_scene(self, camera: int, *, t_s: float, skin_vertices_m: np.ndarray | None = None,
                      marker_centers_m: np.ndarray | None = None, marker_radius_m: float = 0.0,
-                     plate: TexturedSurface | None = None) -> KinectFrame:
-        """Clean frame of any scene: the couch, optionally the skin, marker spheres (world, m) and a plate.
+                     plate: TexturedSurface | None = None) -> tuple[KinectFrame, KinectTruth]:
+        """Clean frame of any scene and its truth: the couch, optionally the skin, marker spheres
+        (world, m) and a plate.
 
         With a plate the color image's albedo comes from a textured pass (the checkerboard).
         """
@@ -598,14 +619,17 @@ class KinectRig:
         depth, label = self._gl.render(world_from_cam)
         cos = incidence(depth, self.intrinsics, self.rays)
         albedo = self._gl.render_flat_color(world_from_cam, PLATE_SUPERSAMPLE) if plate is not None else None
-        frame = KinectFrame(t_s=float(t_s), camera=camera, depth_m=depth, color=shade(label, cos, albedo),
-                            label=label, cos_incidence=cos)
+        frame = KinectFrame(t_s=float(t_s), camera=camera, depth_m=depth, color=shade(label, cos, albedo))
         self._last_clean[camera] = frame
-        return frame
+        return frame, KinectTruth(t_s=float(t_s), camera=camera, label=label, cos_incidence=cos)
 
-    def corrupt(self, frame: KinectFrame, rng: np.random.Generator,
+    def corrupt(self, frame: KinectFrame, truth: KinectTruth, rng: np.random.Generator,
                 others: Sequence[KinectFrame] | None = None) -> KinectFrame:
         """The device's view of a clean frame (imperfections per cfg.tof), with an explicit Generator.
+
+        truth: the frame's own (from the same `render`): the corruption's input (what each
+        pixel sees for its infrared reflectance and multipath, the incidence angle for the
+        axial noise); nothing of it reaches the returned frame but through the noise.
 
         others: clean frames of the other units lighting the scene (interference); by default
         the latest clean frame rendered for each other unit of this rig. With `others` given,
@@ -615,22 +639,25 @@ class KinectRig:
         """
         if frame.corrupted:
             raise ValueError("frame is already corrupted; corrupt the clean frame")
+        if truth.camera != frame.camera or truth.t_s != frame.t_s:
+            raise ValueError(f"truth of unit {truth.camera} at t = {truth.t_s} s given for the frame of unit "
+                             f"{frame.camera} at t = {frame.t_s} s; pass the truth that render returned with it")
         cfg = self.cfg.tof
         if others is None:
             others = [f for c, f in self._last_clean.items() if c != frame.camera]
         illuminators = [Illuminator(self.world_from_cam[f.camera], f.depth_m) for f in others
                         if f.camera != frame.camera]
         depth, resampling = tof_noise.corrupt_depth(
-            frame.depth_m, frame.cos_incidence, frame.label, rng, cfg, rays=self.rays, K=self.intrinsics.K,
+            frame.depth_m, truth.cos_incidence, truth.label, rng, cfg, rays=self.rays, K=self.intrinsics.K,
             world_from_cam=self.world_from_cam[frame.camera], others=illuminators)
         color = frame.color if resampling is None else resampling.apply(frame.color)  # registered through depth
         color = tof_noise.corrupt_color(color, rng, cfg, box=valid_box(frame.depth_m))
         return replace(frame, depth_m=depth, color=color, corrupted=True)
 
     def capture(self, state: PhantomState, camera: int, rng: np.random.Generator) -> KinectFrame:
-        """render + corrupt (corrupt only with cfg.noise): the frame a run records."""
-        frame = self.render(state, camera)
-        return self.corrupt(frame, rng) if self.cfg.noise else frame
+        """render + corrupt (corrupt only with cfg.noise): the frame a run records (observation only)."""
+        frame, truth = self.render(state, camera)
+        return self.corrupt(frame, truth, rng) if self.cfg.noise else frame
 
 
 class KinectLog:

@@ -418,8 +418,9 @@ def corrupt_depth(depth_m: np.ndarray, cos_incidence: np.ndarray, label: np.ndar
     the registered color follows the depth's edge jitter: apply the returned resampling to
     the color image (KinectRig.corrupt does).
 
-    depth_m: clean z-depth; cos_incidence: cosine between each pixel's ray and the surface
-    normal (clean); label: what each pixel sees (for the IR albedo of multipath); rays,
+    depth_m: clean z-depth (the clean KinectFrame's); cos_incidence: cosine between each
+    pixel's ray and the surface normal (clean), and label: what each pixel sees (for the IR
+    albedo of multipath), both the frame's ground truth (twin.sensors.kinect.KinectTruth); rays,
     K: this camera's rays and intrinsics; others: the other units lighting the scene
     (interference), world_from_cam this unit's true pose. The work is done on the box
     around the valid pixels only; nothing outside it has a return.
