@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from twin.config import load_scenario
-from twin.groundtruth import motion_metrics
+from twin.scoring import motion_metrics
 from twin.run import simulate
 from conftest import ROOT
 

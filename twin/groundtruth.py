@@ -20,13 +20,13 @@ SKIN_REGION_CHEST, SKIN_REGION_ABDOMEN = 1, 2
 """Values of gt.npz `skin_region`: anterior chest and anterior abdomen skin vertices (0 elsewhere)."""
 
 
-def _inhale_starts(phase: np.ndarray) -> np.ndarray:
+def inhale_starts(phase: np.ndarray) -> np.ndarray:
     return np.flatnonzero((phase[1:] == 1) & (phase[:-1] == -1)) + 1
 
 
 def cycle_slices(phase: np.ndarray) -> list[slice]:
     """Complete cycles: from each start of inhalation (-1 -> +1) to the next."""
-    starts = _inhale_starts(phase)
+    starts = inhale_starts(phase)
     cycles = [slice(a, b) for a, b in zip(starts[:-1], starts[1:])]
     return cycles or [slice(0, len(phase))]
 
@@ -66,28 +66,8 @@ def loop_width(path_m: np.ndarray, phase: np.ndarray, si_axis: int = 1, levels: 
 
 def mean_period_s(t_s: np.ndarray, phase: np.ndarray) -> float | None:
     """Mean time between successive starts of inhalation, s (None with fewer than two)."""
-    starts = _inhale_starts(phase)
+    starts = inhale_starts(phase)
     return float(np.mean(np.diff(t_s[starts]))) if len(starts) >= 2 else None
-
-
-def motion_metrics(gt: dict[str, np.ndarray]) -> dict[str, float | int | None]:
-    """metrics.json section `gt` from the gt.npz arrays (mm, s)."""
-    phase = gt["phase"]
-    tumor = gt["tumor_center_m"]
-    skin_z = gt["skin_vertices_m"][..., 2]
-    rise = {}
-    for key, region in (("chest_rise_mm", SKIN_REGION_CHEST), ("abdomen_rise_mm", SKIN_REGION_ABDOMEN)):
-        vertices = np.flatnonzero(gt["skin_region"] == region)
-        rise[key] = float(np.max(peak_to_peak(skin_z[:, vertices], phase)) * 1e3) if vertices.size else None
-    return {
-        "tumor_si_mm": float(peak_to_peak(tumor[:, 1], phase) * 1e3),
-        "tumor_ap_mm": float(peak_to_peak(tumor[:, 2], phase) * 1e3),
-        "tumor_lr_mm": float(peak_to_peak(tumor[:, 0], phase) * 1e3),
-        "hysteresis_mm": loop_width(tumor, phase) * 1e3,
-        **rise,
-        "period_s": mean_period_s(gt["t_s"], phase),
-        "n_cycles": max(len(_inhale_starts(phase)) - 1, 0),
-    }
 
 
 def save_gt(path: Path, gt: dict[str, np.ndarray]) -> None:

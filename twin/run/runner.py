@@ -27,10 +27,11 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from twin.config import Scenario, flat_parameters, scenario_to_toml
-from twin.groundtruth import motion_metrics, save_gt
+from twin.groundtruth import save_gt
 from twin.phantom import Phantom, PhantomState
 from twin.provenance import machine
 from twin.run.pipelines import pipelines_for
+from twin.scoring import motion_metrics
 from twin.run.sensors import CROSS_CALIBRATION_STREAM, PLANNING_STREAM, SENSOR_STREAMS, SENSORS, sample
 
 RerunMode = Literal["save", "spawn", "connect", "none"]

@@ -2,7 +2,8 @@
 
 One module per kind of estimate: `tracking` (X-ray trackers, the X-ray paper's 3D error),
 `surface` (the surface paper's surrogates), `calibration` (the Kinect plate calibration and the
-Kinect-NDI cross-calibration). Nothing outside this package reads an estimate
+Kinect-NDI cross-calibration), and `motion`, the ground truth's own motion (what the phantom
+did, to set against what the scenario asked). Nothing outside this package reads an estimate
 and the truth together.
 """
 
@@ -14,8 +15,9 @@ from twin.scoring.calibration import (
     score_cross_calibration,
     transform_error,
 )
+from twin.scoring.motion import motion_metrics
 from twin.scoring.surface import surface_metrics
 from twin.scoring.tracking import xray_tracking_metrics
 
-__all__ = ["CrossCalibrationScore", "PoseError", "calibration_metrics", "pose_error", "score_cross_calibration",
-           "surface_metrics", "transform_error", "xray_tracking_metrics"]
+__all__ = ["CrossCalibrationScore", "PoseError", "calibration_metrics", "motion_metrics", "pose_error",
+           "score_cross_calibration", "surface_metrics", "transform_error", "xray_tracking_metrics"]

@@ -1,0 +1,29 @@
+"""Motion metrics of the ground truth itself (metrics.json `gt`): what the phantom did, per
+breathing cycle, measured from the gt.npz arrays, to set against what the scenario asked."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.groundtruth import (SKIN_REGION_ABDOMEN, SKIN_REGION_CHEST, inhale_starts, loop_width, mean_period_s,
+                              peak_to_peak)
+
+
+def motion_metrics(gt: dict[str, np.ndarray]) -> dict[str, float | int | None]:
+    """metrics.json section `gt` from the gt.npz arrays (mm, s)."""
+    phase = gt["phase"]
+    tumor = gt["tumor_center_m"]
+    skin_z = gt["skin_vertices_m"][..., 2]
+    rise = {}
+    for key, region in (("chest_rise_mm", SKIN_REGION_CHEST), ("abdomen_rise_mm", SKIN_REGION_ABDOMEN)):
+        vertices = np.flatnonzero(gt["skin_region"] == region)
+        rise[key] = float(np.max(peak_to_peak(skin_z[:, vertices], phase)) * 1e3) if vertices.size else None
+    return {
+        "tumor_si_mm": float(peak_to_peak(tumor[:, 1], phase) * 1e3),
+        "tumor_ap_mm": float(peak_to_peak(tumor[:, 2], phase) * 1e3),
+        "tumor_lr_mm": float(peak_to_peak(tumor[:, 0], phase) * 1e3),
+        "hysteresis_mm": loop_width(tumor, phase) * 1e3,
+        **rise,
+        "period_s": mean_period_s(gt["t_s"], phase),
+        "n_cycles": max(len(inhale_starts(phase)) - 1, 0),
+    }
