@@ -3,20 +3,15 @@
 The sensors come from twin.run.sensors.SENSORS and the pipelines from the registry in
 twin.run.pipelines: nothing here names either.
 
-Run folder (DESIGN.md): scenario.toml (resolved), gt.npz, estimates.npz, metrics.json,
-recording.rrd (with Rerun saving) and `status`, written last: "ok", or "error: ..." for a
-run that failed (then whatever was computed is kept, but there is no metrics.json). A run
-whose simulation finished but one pipeline could not (e.g. the surface pipeline on a
-sequence too short for LLE) keeps everything else, metrics.json included, with that
-section holding only its `error`; its status is "error: <pipeline>: ..." and
-`run_scenario` raises `PipelineError` after writing. A folder without `status` is a run
-that was interrupted. Starting a run removes the
-folder's old status and metrics first, so a stale "ok" never stands next to new data.
+The run folder (twin.run.folder): a run whose simulation finished but one pipeline could not
+(e.g. the surface pipeline on a sequence too short for LLE) keeps everything else,
+metrics.json included, with that section holding only its `error`; its status is
+"error: <pipeline>: ..." and `run_scenario` raises `PipelineError` after writing. A run that
+failed before keeps what it computed, but has no metrics.json.
 """
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,10 +21,10 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from twin.config import Scenario, flat_parameters, scenario_to_toml
-from twin.groundtruth import save_gt
+from twin.config import Scenario, flat_parameters
 from twin.phantom import Phantom, PhantomState
 from twin.provenance import machine
+from twin.run.folder import RunFolder
 from twin.run.pipelines import pipelines_for
 from twin.scoring import motion_metrics
 from twin.run.sensors import CROSS_CALIBRATION_STREAM, PLANNING_STREAM, SENSOR_STREAMS, SENSORS, sample
@@ -174,28 +169,14 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     return sim
 
 
-def _save(out_dir: Path, sim: Simulation, save_obs: bool, gt: dict[str, np.ndarray] | None = None) -> None:
-    """gt.npz (`gt`: the log's arrays if already built), and with save_obs the sensors'
-    obs/*.npz (also for a failed run: what there is)."""
-    if len(sim.gt):
-        save_gt(out_dir / "gt.npz", sim.gt.arrays() if gt is None else gt)
-    if save_obs:
-        (out_dir / "obs").mkdir(exist_ok=True)
-        for name, sampler in sim.sensors.items():
-            if len(sampler.log):
-                np.savez_compressed(out_dir / "obs" / f"{name}.npz", **sampler.arrays())
-
-
 def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", progress: bool = False,
                  save_obs: bool = False) -> RunResult:
     """Run the scenario into out_dir (see the module docstring for what is written)."""
     from twin.viz import RunRecorder  # the only Rerun import site
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("status", "metrics.json"):
-        (out_dir / stale).unlink(missing_ok=True)
-    (out_dir / "scenario.toml").write_text(scenario_to_toml(scenario))
-    rrd = out_dir / "recording.rrd" if rerun == "save" else None
+    folder = RunFolder(out_dir)
+    folder.start(scenario)
+    rrd = folder.recording if rerun == "save" else None
     started = time.perf_counter()
     built: list[Simulation] = []
     try:
@@ -225,13 +206,13 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
                 sensor_metrics.setdefault(pipeline.section, {}).update(section)
     except BaseException as error:
         if built:
-            _save(out_dir, built[0], save_obs)
+            folder.save_truth_and_observations(built[0].gt.arrays() if len(built[0].gt) else None,
+                                               built[0].sensors, save_obs)
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
-        (out_dir / "status").write_text(f"error: {message}\n")
+        folder.finish(f"error: {message}")
         raise
     wall_s = time.perf_counter() - started
-    _save(out_dir, sim, save_obs, gt)
-    np.savez_compressed(out_dir / "estimates.npz", **estimates)
+    folder.save_truth_and_observations(gt, sim.sensors, save_obs)
     metrics = {
         "gt": motion_metrics(gt),
         **sensor_metrics,
@@ -239,9 +220,9 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
                 "realtime_factor": scenario.scenario.duration_s / wall_s, "rerun": rerun,
                 "argv": sys.argv, "machine": machine()},
     }
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    folder.save_results(estimates, metrics)
     if failures:
-        (out_dir / "status").write_text(f"error: {failures[0]}\n")
+        folder.finish(f"error: {failures[0]}")
         raise PipelineError(failures[0])
-    (out_dir / "status").write_text("ok\n")
+    folder.finish("ok")
     return RunResult(out_dir=out_dir, metrics=metrics, gt=gt)
