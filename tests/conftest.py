@@ -31,10 +31,18 @@ SPREAD_MODULES = {"test_scenes", "test_fidelity"}
 """Modules whose tests share no fixture: each test may go to either xdist worker."""
 
 
+LONG_FIRST = ("test_surface_pipeline", "test_sweep", "test_fidelity", "test_scenes")
+"""Modules whose groups take minutes: handed out first, so that no worker is left alone with
+one of them at the end."""
+
+
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's loadgroup: a module's tests stay on one worker (its module-scoped
     fixtures, often a whole run, are built once), except in SPREAD_MODULES and tests that name
-    their own `xdist_group` (an expensive test that shares nothing, so it can run beside them)."""
+    their own `xdist_group` (an expensive test that shares nothing, so it can run beside them).
+    The long modules go first (LONG_FIRST)."""
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
     for item in items:
         if item.get_closest_marker("xdist_group") is None and item.module.__name__ not in SPREAD_MODULES:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))

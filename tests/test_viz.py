@@ -6,6 +6,7 @@ per frame and the skin scales about the origin, so every logged value can be pre
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -265,11 +266,28 @@ def _wait_until(condition, what: str, server: subprocess.Popen, timeout_s: float
     deadline = time.monotonic() + timeout_s
     while not condition():
         if server.poll() is not None:
-            raise AssertionError(f"the Rerun server exited ({server.returncode}) before {what}: "
-                                 f"{server.communicate()[0][-2000:]}")
+            raise AssertionError(f"the Rerun server exited ({server.returncode}) before {what}")
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(0.05)
+
+
+def _stop_group(server: subprocess.Popen, timeout_s: float = SERVER_START_S) -> None:
+    """SIGINT to the server's process group (the CLI's documented stop, "Abort with Ctrl-C"),
+    wait until every process of it is gone, SIGKILL what is left after timeout_s."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(server.pid, signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        server.poll()  # reap the script
+        try:
+            os.killpg(server.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(server.pid, signal.SIGKILL)
+    server.wait(timeout=timeout_s)
 
 
 def _listening(port: int) -> bool:
@@ -303,8 +321,11 @@ def test_connect_mode_streams_to_grpc_server(tmp_path: Path) -> None:
     cli = Path(sys.executable).with_name("rerun")
     # The CLI's analytics config and state go to tmp_path, not the user's home.
     env = {**os.environ, **{k: str(tmp_path) for k in ("HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME")}}
+    # Its own session: the `rerun` script runs the CLI binary as a child, so the test stops the
+    # whole group; output to a file, not a pipe the child could hold open.
+    log = (tmp_path / "server.log").open("w")
     server = subprocess.Popen([str(cli), "--port", str(port), "--bind", "127.0.0.1", "--save", str(received)],
-                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     state = synthetic_state(0.0, _base_meshes())
     try:
         _wait_until(lambda: _listening(port), "it listened", server)
@@ -321,13 +342,8 @@ def test_connect_mode_streams_to_grpc_server(tmp_path: Path) -> None:
 
         _wait_until(settled, "the received stream to settle", server)
     finally:
-        server.send_signal(signal.SIGINT)  # the CLI's documented stop ("Abort with Ctrl-C")
-        try:
-            server.communicate(timeout=SERVER_START_S)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.communicate()
-            raise
+        _stop_group(server)
+        log.close()
     back = _read_streamed_rrd(received)
     assert back.application_id == "twin" and back.n_blueprints == 1
     assert back.static_cell("__properties", "RecordingInfo:name").as_py() == ["live"]

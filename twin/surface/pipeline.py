@@ -14,7 +14,7 @@
 
 Planning labels: eq. 5 needs the tumor's position over the frames it is fitted on (the
 paper knew its phantom's tumor motion over the first half of each recording). In the
-twin they come from a planning channel (`run.PlanningSampler`: the tumor center measured
+twin they come from a planning channel (`twin.run.pipelines.PlanningSampler`: the tumor center measured
 over the training part only, with the scenario's label noise), never from the simulator.
 """
 
