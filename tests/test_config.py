@@ -107,3 +107,34 @@ def test_configs_are_frozen(component, field, value):
     assert getattr(config, field) == before
     variant = config.model_copy(update={field: value})
     assert getattr(variant, field) == value and getattr(config, field) == before
+
+
+SECRET = "root:x:0:0:root:/root:/bin/bash"
+"""A line of a file that is no trace: an error must never show it."""
+
+
+@pytest.mark.parametrize("content, match", [
+    (SECRET + "\n" + SECRET + "\n", r"the first line is not the header 'time_s,value'$"),
+    ("time_s,value\n" + "".join(f"{i / 10},{SECRET}\n" for i in range(20)),
+     r"the lines after the header are not 2 comma-separated numbers$"),
+    ("time_s,value\n" + "".join(f"{i / 10},{i},{i}\n" for i in range(20)), r"needs 2 columns \(time_s,value\), got 3$"),
+    ("time_s,value\n" + "".join(f"{i / 10},{i}\n" for i in range(5)), r"needs at least 10 rows, has 5$"),
+    ("time_s,value\n" + "".join(f"{i / 10},{'nan' if i == 7 else i}\n" for i in range(20)), "NaN or infinite"),
+    ("time_s,value\n" + "".join(f"{(i % 10) / 10},{i}\n" for i in range(20)), "time_s does not increase strictly$"),
+    ("time_s,value\n" + "".join(f"{i / 10},{i}\n" for i in range(40)),
+     r"covers 3.9 s but scenario.duration_s = 20.0"),
+])
+def test_a_bad_trace_file_is_refused_at_load_without_its_content(content, match, write_toml):
+    (write_toml(content, name="trace.csv"))
+    path = write_toml('[breathing]\nmodel = "trace"\ntrace_file = "trace.csv"\n')
+    with pytest.raises(ScenarioError, match=match) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert "\n" not in message and SECRET not in message
+    assert message.startswith(f"{path}: ")
+
+
+def test_a_binary_trace_file_is_refused_at_load(write_toml, tmp_path):
+    (tmp_path / "trace.csv").write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ScenarioError, match=r"not a text file; needs a CSV with the header 'time_s,value'$"):
+        load_scenario(write_toml('[breathing]\nmodel = "trace"\ntrace_file = "trace.csv"\n'))

@@ -182,3 +182,15 @@ def test_kinect_and_marker_observations(run_dir):
     assert calibration["ndi_ok"] and calibration["ndi_err_max_mm"] < 4.0
     back = read_rrd(run_dir / "recording.rrd")
     assert {"world/kinect/0/image/depth", "world/kinect/1/image/color", "world/kinect/0/points"} <= back.paths()
+
+
+def test_a_bad_trace_file_exits_2_before_any_run_folder(tmp_path):
+    secret = "root:x:0:0:root:/root:/bin/bash"
+    (tmp_path / "passwd").write_text(secret + "\n" + secret + "\n")
+    scene = tmp_path / "trace.toml"
+    scene.write_text('[breathing]\nmodel = "trace"\ntrace_file = "passwd"\n')
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["run", str(scene), "--out", str(out)])
+    assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+    assert "the first line is not the header 'time_s,value'" in result.output and secret not in result.output
+    assert not out.exists()

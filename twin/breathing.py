@@ -32,6 +32,7 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from twin.config import BreathingConfig, IrregularBreathing, LujanBreathing, ScenarioError, TraceBreathing
+from twin.tracefile import read_csv_columns
 
 # Per-cycle draws are clipped so that no cycle is absurd (a 0.2 s breath, a negative
 # amplitude): period within [0.4, 2.0] x nominal, amplitude within [0.2, 2.0] x nominal.
@@ -159,23 +160,13 @@ class _TracePattern:
 
 
 def read_trace(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a surrogate trace CSV with header `time_s,value`, min-max scaled to [0, 1];
-    ScenarioError if unusable."""
-    if not path.is_file():
-        raise ScenarioError(f"breathing.trace_file: no such file {path}")
-    try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    except ValueError as error:
-        raise ScenarioError(f"{path}: not a CSV of numbers time_s,value: {error}") from None
-    header = path.read_text().splitlines()[0].replace(" ", "").lower()
-    if header != "time_s,value" or data.shape[1] != 2:
-        raise ScenarioError(f"{path}: needs the header 'time_s,value' and two columns, got {header!r}")
-    t_s, value = data[:, 0], data[:, 1]
-    if len(t_s) < 10 or not np.all(np.isfinite(data)) or np.any(np.diff(t_s) <= 0):
-        raise ScenarioError(f"{path}: needs at least 10 finite rows with strictly increasing time_s")
+    """A surrogate trace CSV with header `time_s,value` (twin.tracefile checks it), time from 0,
+    the value min-max scaled to [0, 1]; ScenarioError if unusable."""
+    columns = read_csv_columns(path, ("time_s", "value"))
+    t_s, value = columns["time_s"], columns["value"]
     span = value.max() - value.min()
     if span <= 0:
-        raise ScenarioError(f"{path}: the trace is constant; nothing to normalize")
+        raise ScenarioError(f"breathing.trace_file = {str(path)!r}: the trace is constant; nothing to normalize")
     return t_s - t_s[0], (value - value.min()) / span
 
 

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Discriminator, Field, Tag, ValidationError, model_validator
 
 from twin.schema import Frozen, ScenarioError, read_toml
+from twin.tracefile import read_csv_columns
 
 from twin.sensors.kinect import KinectConfig  # noqa: E402
 from twin.sensors.marker_tracker import MarkerTrackerConfig  # noqa: E402
@@ -335,11 +336,25 @@ def parse_scenario(data: dict[str, Any], *, source: Path | None = None) -> Scena
         scenario = Scenario.model_validate({**data, "source": source})
     except ValidationError as error:
         raise ScenarioError(_one_line(error, where)) from None
-    trace = getattr(scenario.breathing, "trace_file", None)
-    if trace is not None and not scenario.resolve_path(trace).is_file():
-        raise ScenarioError(f"{where}: breathing.trace_file = {str(trace)!r}: no such file "
-                            f"(resolved to {scenario.resolve_path(trace)})")
+    if isinstance(scenario.breathing, TraceBreathing):
+        _check_trace(scenario, where)
     return scenario
+
+
+def _check_trace(scenario: Scenario, where: str) -> None:
+    """The trace file is read and checked at load (twin.tracefile), so a bad one never starts
+    a run; it must cover the run (breath holds stop its clock)."""
+    cfg = scenario.breathing
+    path = scenario.resolve_path(cfg.trace_file)
+    try:
+        t_s = read_csv_columns(path, ("time_s", "value"), f"breathing.trace_file = {str(cfg.trace_file)!r}")["time_s"]
+    except ScenarioError as error:
+        raise ScenarioError(f"{where}: {error}") from None
+    covered_s = float(t_s[-1] - t_s[0]) + sum(h.duration_s for h in cfg.breath_holds)
+    if covered_s < scenario.scenario.duration_s:
+        raise ScenarioError(f"{where}: breathing.trace_file = {str(cfg.trace_file)!r} covers "
+                            f"{t_s[-1] - t_s[0]:.1f} s but scenario.duration_s = {scenario.scenario.duration_s}; "
+                            "shorten the run")
 
 
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
