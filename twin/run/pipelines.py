@@ -40,6 +40,9 @@ class Pipeline(Protocol):
     def attach(self, sim: Simulation, rng: np.random.Generator) -> list:
         """Before stepping: subscribe to sensors; returns extra samplers to step with them."""
 
+    def finish(self) -> None:
+        """Causal pipelines only: after the last frame (flush what is pending)."""
+
     def run(self, sim: Simulation, truth: dict[str, np.ndarray], rng: np.random.Generator,
             recorder) -> tuple[dict[str, np.ndarray], dict]:
         """After the simulation: (estimates.npz arrays, metrics section)."""

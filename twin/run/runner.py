@@ -110,8 +110,9 @@ class Simulation:
     set-up knowledge a pipeline may use (the couch is where the plan put it)."""
     pipelines: list = field(default_factory=list)
     """The scenario's pipelines (twin.run.pipelines), in registration order."""
-    calibration: dict | None = None
-    """metrics.json `calibration` (with a Kinect pair)."""
+    sensor_metrics: dict[str, dict] = field(default_factory=dict)
+    """Each sensor's metrics.json section (`section` of its sampler), taken before the sensors
+    close (the Kinect's scores the cross-calibration by rendering)."""
 
     def pipeline(self, name: str):
         """The pipeline registered as `name`, or None."""
@@ -136,15 +137,12 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
         gt=GroundTruthLog(phantom, np.arange(0.0, meta.duration_s + 1e-9, 1.0 / meta.gt_rate_hz), recorder),
         sensors={}, bed_shift_m=phantom.bed_shift_m)
     sensor_rngs = streams.sensors.spawn(SENSOR_STREAMS)
-    if not sensors:
-        scenario = scenario.model_copy(update={"kinect": None, "xray": None, "markers": None, "surface": None,
-                                               "tracking": None})
     for entry in SENSORS:
-        if getattr(scenario, entry.table) is not None:
+        if sensors and getattr(scenario, entry.table) is not None:
             sim.sensors[entry.table] = entry.factory(phantom, sensor_rngs[entry.stream], recorder,
                                                      keep_frames=keep_kinect_frames)
     extra: list = []
-    sim.pipelines = pipelines_for(scenario)
+    sim.pipelines = pipelines_for(scenario) if sensors else []
     for pipeline in sim.pipelines:
         extra += pipeline.attach(sim, sensor_rngs[PLANNING_STREAM])
     for sampler in sim.sensors.values():
@@ -159,8 +157,7 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
         for pipeline in sim.pipelines:
             if pipeline.causal:
                 pipeline.finish()
-        if "kinect" in sim.sensors:
-            sim.calibration = sim.sensors["kinect"].metrics()
+        sim.sensor_metrics = {sampler.section: sampler.metrics() for sampler in sim.sensors.values()}
     finally:
         for sampler in sim.sensors.values():
             close = getattr(sampler, "close", None)
@@ -188,10 +185,7 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
         with RunRecorder(run_name=scenario.scenario.name, mode=rerun, rrd_path=rrd,
                          properties=flat_parameters(scenario), blueprint=blueprint) as recorder:
             sim = simulate(scenario, recorder, progress, on_start=built.append, keep_kinect_frames=save_obs)
-            sensor_metrics = {entry.table: sim.sensors[entry.table].metrics() for entry in SENSORS
-                              if entry.table in sim.sensors and entry.table != "kinect"}
-            if sim.calibration is not None:
-                sensor_metrics["calibration"] = sim.calibration
+            sensor_metrics = dict(sim.sensor_metrics)
             estimates: dict[str, np.ndarray] = {}
             gt = sim.gt.arrays()
             failures: list[str] = []
