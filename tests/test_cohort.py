@@ -248,7 +248,8 @@ def test_decorrelation_grows_with_severity(large):
 @pytest.mark.slow
 def test_the_tumor_fits_its_lung_in_the_tightest_patients(large):
     """build_anatomy refuses a tumor that leaves its lung: in each lobe, the two largest tumors
-    for their body of N_LARGE draws fit, as a spheroid and as two random polytopes."""
+    for their body of N_LARGE draws fit, as a spheroid and as two random polytopes. (Without the
+    lung trees: they are grown around the tumor after the fit is checked, 85 % of a build.)"""
     from twin.config import PhantomConfig, TumorConfig
     from twin.phantom.anatomy import build_anatomy
 
@@ -257,7 +258,7 @@ def test_the_tumor_fits_its_lung_in_the_tightest_patients(large):
         tightest = sorted(of_lobe, key=lambda p: (p.tumor["radius_mm"] + max(map(abs, p.tumor["offset_mm"])))
                           / min(p.body["width_mm"], p.body["depth_mm"]))[-2:]
         for patient in tightest:
-            phantom = PhantomConfig(resolution="coarse", **patient.body)
+            phantom = PhantomConfig(resolution="coarse", lung_trees=False, **patient.body)
             for shape, seed in (("spheroid", 0), ("polytope", 1), ("polytope", 2)):
                 build_anatomy(phantom, TumorConfig(**{**patient.tumor, "shape": shape}), np.random.default_rng(seed))
 

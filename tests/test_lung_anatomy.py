@@ -8,8 +8,8 @@ sampling the ray through the deformed tets, and Weibel's model A diameters.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -287,22 +287,38 @@ def test_lungs_darken_at_inhale_as_the_tet_volumes_predict(bare):
         assert measured < sums[(1.0, view)][0] < 0  # darker as the breath goes in
 
 
-def test_energy_bins_1_without_the_new_anatomy_is_the_old_image_bit_for_bit(bare):
-    """lung_trees = false and lung_density = "constant" give the bytes the renderer gave before this
-    anatomy (hashes from the thorax anatomy's code before the trees, commit 0a28762, on the same
-    scenario, seed and state; the trees' branch had checked 280dc94's ellipsoid anatomy the same way)."""
+OLD_IMAGE = Path(__file__).parent / "data" / "bare_anatomy_0a28762.npz"
+"""The image of the check below made by the thorax anatomy's code before the trees (commit 0a28762):
+every 4th pixel of each row and column, and every row's and column's sum (float64), of the line
+integrals, tumor path lengths and noisy gray levels. Bit for bit equal to today's on the machine
+that made it (an AMD EPYC); on an Intel Xeon both differ from it in the last bits (hashes were
+first stored here: BLAS's projection of the vertices, and so the rounding, differs by CPU)."""
+ULP_ROUNDING = {"line_integrals": 2e-6, "tumor_path_m": 4e-9}
+"""Per-pixel tolerance, float rounding across CPUs: 2 float32 ulp at the largest value (9.3, ulp
+9.5e-7; 0.028 m, ulp 1.9e-9)."""
+
+
+def test_energy_bins_1_without_the_new_anatomy_is_the_old_image_to_float_rounding(bare):
+    """lung_trees = false and lung_density = "constant" give the image the renderer gave before this
+    anatomy (OLD_IMAGE: the same scenario, seed and state; the trees' branch had checked 280dc94's
+    ellipsoid anatomy the same way): each pixel to ULP_ROUNDING, the gray levels (after quantum noise
+    of the same draws) to one level at 0.1 % of the pixels at most."""
     phantom, states = bare
     state = states[0.5][0]
     pair = XrayPair.from_phantom(XrayConfig(size_px=256, photons=1e4, noise_sigma=0.01, lung_density="constant"),
                                  phantom)
     clean = pair.render_clean(state)
     frame = pair.corrupt(clean, np.random.default_rng(7))
-
-    def sha(a):
-        return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()[:16]
-
-    assert [sha(clean.line_integrals), sha(clean.tumor_path_m), sha(frame.images)] == \
-        ["1fbecd1859e9ce43", "2dd307d3157dfa0f", "03db6578d7f29024"]
+    old = np.load(OLD_IMAGE)
+    for name, image in (("line_integrals", clean.line_integrals), ("tumor_path_m", clean.tumor_path_m)):
+        tol = ULP_ROUNDING[name]
+        np.testing.assert_allclose(image[:, ::4, ::4], old[f"{name}_every4"], rtol=0, atol=tol, err_msg=name)
+        for axis, key in ((2, "row_sums"), (1, "col_sums")):
+            np.testing.assert_allclose(image.astype(np.float64).sum(axis=axis), old[f"{name}_{key}"], rtol=0,
+                                       atol=tol * image.shape[axis], err_msg=f"{name} {key}")
+    levels = frame.images[:, ::4, ::4].astype(int) - old["images_every4"]
+    assert np.abs(levels).max() <= 1 and np.count_nonzero(levels) <= 1e-3 * levels.size
+    assert clean.tumor_path_m.max() > 0.01 and clean.line_integrals.max() > 5.0  # the tumor and the body are there
 
 
 @pytest.mark.parametrize(("table", "key", "value"), [("xray", "lung_density", "voxel"),

@@ -12,7 +12,7 @@ from twin.phantom.sim import DRIVE_STABLE_W_DT
 from twin.phantom.anatomy import build_anatomy
 from twin.phantom.lung_trees import winding_inside
 from twin.config import PhantomConfig, TumorConfig, ScenarioError
-from twin.sensors.xray.attenuation import PARENT
+from twin.sensors.xray.attenuation import PARENT, TREE_ORGANS
 
 LOBES = ["right_lower", "right_upper", "right_middle", "left_lower", "left_upper"]
 
@@ -23,13 +23,14 @@ def phantom():
                    np.random.default_rng(0))
 
 
-def _occupancy(mesh, points):
+def _occupancy(mesh, points, tree=False):
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices_m.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     inside = scene.compute_occupancy(o3d.core.Tensor(points.astype(np.float32)), nsamples=3).numpy() > 0.5
-    # Open3D's float32 ray parity misreads a few points far from the trees' thin tubes: confirm
-    # its (few) inside points by the exact winding number.
-    if len(mesh.faces) > 2000 and inside.sum() < 20_000:
+    # Open3D's float32 ray parity misreads a few points far from a lung tree's thin tubes: confirm
+    # its (few) inside points by the exact winding number. (Confirming the skin's and lungs' too,
+    # nearly all truly inside, cost 3 of this test's 3.5 minutes a lobe.)
+    if tree and inside.sum() < 20_000:
         inside[inside] = winding_inside(mesh, points[inside])
     return inside
 
@@ -49,7 +50,7 @@ def test_organs_are_closed_disjoint_and_the_tumor_is_in_its_lung(lobe):
         assert tm.is_watertight and tm.is_winding_consistent and tm.volume > 0, name
     skin = anatomy.organs["skin"]
     points = np.random.default_rng(2).uniform(skin.vertices_m.min(0), skin.vertices_m.max(0), (200_000, 3))
-    inside = {n: _occupancy(m, points) for n, m in anatomy.organs.items()}
+    inside = {n: _occupancy(m, points, n in TREE_ORGANS) for n, m in anatomy.organs.items()}
     lung = "lung_right" if lobe.startswith("right") else "lung_left"
     organs = [n for n in inside if n not in ("skin", "tumor")]
     for i, a in enumerate(organs):
@@ -69,7 +70,7 @@ def test_organs_are_closed_disjoint_and_the_tumor_is_in_its_lung(lobe):
         for b in organs:
             nested = a == "tumor" and b == lung or a != "tumor" and b in (PARENT[a],) or PARENT[b] == a
             if b != a and not nested:
-                inside_b = _occupancy(anatomy.organs[b], vertices)
+                inside_b = _occupancy(anatomy.organs[b], vertices, b in TREE_ORGANS)
                 if inside_b.any():
                     inside_b[inside_b] = _distance(anatomy.organs[b], vertices[inside_b]) > 5e-5
                 assert not inside_b.any(), f"{a} reaches into {b}"
@@ -90,8 +91,6 @@ def test_vertex_budget(anatomy):
     """Every organ vertex is embedded in the tets and every face rasterized in the DRR: the organs
     but the lung trees within 30k vertices (25.3k measured), the trees within their own budget
     (tests/test_lung_anatomy.py)."""
-    from twin.sensors.xray.attenuation import TREE_ORGANS
-
     assert sum(len(m.vertices_m) for n, m in anatomy.organs.items() if n not in TREE_ORGANS) < 30_000
 
 

@@ -237,9 +237,33 @@ def ray_installed():
     return pytest.importorskip("ray", reason="Ray is the optional extra twin[ray]: pip install 'twin[ray]'")
 
 
+GT_ONLY_BASE = """\
+[scenario]
+name = "gt_only"
+duration_s = 0.4
+seed = 3
+gt_rate_hz = 10.0
+[breathing]
+period_s = 2.0
+[phantom]
+resolution = "coarse"
+"""
+GT_ONLY_SWEEP = """\
+[sweep]
+name = "gt_only"
+base = "base.toml"
+[sweep.axes]
+"breathing.tumor_si_mm" = [10.0, 20.0]
+"""
+"""Two points of the coarse phantom alone, ~3 s each: what crosses Ray (a point's scenario out,
+its row and files back) is the same whatever the sensors, and the process executor's test
+shows a sensor run's table bit for bit."""
+
+
 @pytest.mark.slow
-def test_ray_executor_gives_the_serial_table(ray_installed, serial_sweep, tmp_path, monkeypatch):
-    sweep, serial = serial_sweep
+def test_ray_executor_gives_the_serial_table(ray_installed, tmp_path, monkeypatch):
+    sweep = load_sweep(write_sweep(tmp_path / "gt_only", GT_ONLY_SWEEP, GT_ONLY_BASE))
+    serial = run_sweep(sweep, tmp_path / "serial", executor="serial")
     # Without RAY_ADDRESS the sweep starts a Ray of its own, also where a `ray start` cluster was
     # never stopped: its address, left in Ray's temp folder (RAY_TMPDIR/ray), is not joined.
     temp = Path(tempfile.mkdtemp(prefix="rl", dir="/tmp"))  # short: Ray's socket paths have a length limit
@@ -253,7 +277,7 @@ def test_ray_executor_gives_the_serial_table(ray_installed, serial_sweep, tmp_pa
         summary = run_sweep(sweep, tmp_path / "ray", executor="ray", workers=2)
     finally:
         shutil.rmtree(temp, ignore_errors=True)
-    assert (summary.ok, summary.executor) == (4, "ray")
+    assert (summary.ok, summary.executor) == (2, "ray")
     assert deterministic(read_table(tmp_path / "ray")) == deterministic(read_table(serial.out_dir))
 
 

@@ -155,7 +155,8 @@ def test_beam_hardening_effective_mu_falls_with_thickness():
     assert mu_eff[0] / mu_eff[-1] > 1.1  # ~20 % over 1-40 cm at 120 kVp
     assert mu.min() < mu_eff.min() and mu_eff.max() < mu.max()
     T1, _ = transmission(L[None], mu[:, :1], np.ones(1))
-    np.testing.assert_allclose(-np.log(T1) / L, mu[0, 0], rtol=1e-12)
+    # T in float32's exp: -ln T within 6e-8 (1 + a) + 1.2e-7 of a = mu L >= 0.2 (spectrum.transmission)
+    np.testing.assert_allclose(-np.log(T1) / L, mu[0, 0], rtol=1e-6)
 
 
 def test_scatter_raises_the_floor_as_the_spr_predicts():
@@ -259,3 +260,32 @@ def test_a_run_samples_each_exposure_and_records_its_middle():
     middle = np.array([again.state_at(float(t)).tumor_center_m for t in pairs])
     np.testing.assert_allclose(arrays["gt_center_m"], middle, atol=1e-12)
     assert np.linalg.norm(middle[-1] - middle[0]) > 1e-4  # the tumor moved (0.17 mm): states differ far above atol
+
+
+@pytest.mark.parametrize("mean", [3.0, 3000.0])
+def test_sliced_poisson_draws_exact_poisson_counts(mean):
+    """The two-thread quantum noise is Poisson: over 2^18 pixels of one mean, the sample mean and
+    variance within 5 standard errors of the mean (sqrt(m / n) and sqrt((m + 2 m^2) / n), a Poisson's),
+    and at mean 3 each count's frequency to the pmf (chi-square, 5 sigma of its 9 dof; a rounded
+    normal, the usual shortcut, is off by far more); the same generator state gives the same counts,
+    the slices their own streams."""
+    from scipy import stats
+
+    from twin.sensors.xray.detector import POISSON_SLICES, sliced_poisson
+
+    n = 1 << 18
+    counts = sliced_poisson(np.full((2, 256, 512), mean), np.random.default_rng(11)).ravel()
+    assert counts.dtype == np.int64 and counts.size == n
+    assert abs(counts.mean() - mean) < 5 * np.sqrt(mean / n)
+    assert abs(counts.var() - mean) < 5 * np.sqrt((mean + 2 * mean**2) / n)
+    if mean < 10:
+        k = np.arange(10)
+        expected = n * stats.poisson.pmf(k, mean)
+        observed = np.bincount(np.minimum(counts, 9), minlength=10).astype(float)
+        expected[-1] = n * stats.poisson.sf(8, mean)
+        chi2 = np.sum((observed - expected) ** 2 / expected)
+        assert chi2 < 9 + 5 * np.sqrt(2 * 9)
+    again = sliced_poisson(np.full((2, 256, 512), mean), np.random.default_rng(11)).ravel()
+    assert np.array_equal(counts, again)
+    halves = counts.reshape(POISSON_SLICES, -1)
+    assert not np.array_equal(halves[0], halves[1])

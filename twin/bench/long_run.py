@@ -40,23 +40,34 @@ def _du_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+_MEASURE = ("import os, sys; pid = os.posix_spawn(sys.executable, [sys.executable, *sys.argv[2:]], os.environ); "
+            "_, status, usage = os.wait4(pid, 0); open(sys.argv[1], 'w').write(str(usage.ru_maxrss)); "
+            "sys.exit(os.waitstatus_to_exitcode(status))")
+"""A small Python that starts the command and writes its ru_maxrss (KiB) to a file. Linux starts a
+process's ru_maxrss at the resident set of the process it was spawned from (exec keeps the old
+image's high-water mark): spawned straight from a large parent (a test worker of 6 GB), the child
+reads 6 GB. Spawned from this ~10 MB one, it reads its own."""
+
+
 def _run_child(scene: Path, out_dir: Path, seconds: float) -> dict:
-    """`twin run` in a child process: its wall time, peak RSS (wait4's, of that child alone) and
-    its one-line output."""
-    command = [sys.executable, "-c", "from twin.cli import app; app()", "run", str(scene), "--out", str(out_dir),
+    """`twin run` in a child process: its wall time, peak RSS (wait4's, of that child and its
+    children, through _MEASURE) and its one-line output."""
+    command = ["-c", "from twin.cli import app; app()", "run", str(scene), "--out", str(out_dir),
                "--duration", repr(seconds), "--rerun", "none", "--save-obs"]
-    with tempfile.TemporaryFile("w+") as stdout, tempfile.TemporaryFile("w+") as stderr:
+    with tempfile.TemporaryFile("w+") as stdout, tempfile.TemporaryFile("w+") as stderr, \
+            tempfile.TemporaryDirectory() as tmp:
+        rss_file = Path(tmp) / "maxrss_kib"
         started = time.perf_counter()
-        child = subprocess.Popen(command, stdout=stdout, stderr=stderr, text=True)
-        _, status, usage = os.wait4(child.pid, 0)
+        code = subprocess.run([sys.executable, "-c", _MEASURE, str(rss_file), *command], stdout=stdout,
+                              stderr=stderr, text=True).returncode
         wall_s = time.perf_counter() - started
-        child.returncode = code = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
         stdout.seek(0)
         stderr.seek(0)
         output, errors = stdout.read().strip(), stderr.read().strip()
+        peak_kib = int(rss_file.read_text()) if rss_file.is_file() else 0
     if code != 0:
         raise RuntimeError(f"twin run exited {code}: {(errors or output).splitlines()[-1:]}")
-    return {"wall_s": wall_s, "peak_rss_bytes": usage.ru_maxrss * 1024, "output": output}
+    return {"wall_s": wall_s, "peak_rss_bytes": peak_kib * 1024, "output": output}
 
 
 def _read_back(run_dir: Path) -> dict:

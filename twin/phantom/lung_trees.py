@@ -34,6 +34,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import manifold3d
+import numba
 import numpy as np
 
 from twin.phantom.state import Mesh
@@ -127,20 +128,35 @@ def mediastinum_landmarks(lungs: dict[str, Mesh], heart: Mesh, torso_top_y_m: fl
 
 # -- geometry helpers -------------------------------------------------------------------------
 
-def winding_inside(mesh: Mesh, points_m: np.ndarray, chunk: int = 2048) -> np.ndarray:
+def winding_inside(mesh: Mesh, points_m: np.ndarray) -> np.ndarray:
     """(N,) bool: points inside a closed mesh (generalized winding number > 1/2, van Oosterom &
-    Strackee's solid angle of each face)."""
-    tri = mesh.vertices_m[mesh.faces]
-    inside = np.empty(len(points_m), bool)
-    for s in range(0, len(points_m), chunk):
-        p = points_m[s:s + chunk]
-        a, b, c = (tri[None, :, k] - p[:, None] for k in range(3))
-        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-        det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-        den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc + np.einsum("pfi,pfi->pf", b, c) * la
-               + np.einsum("pfi,pfi->pf", c, a) * lb)
-        inside[s:s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi) > 0.5
+    Strackee's solid angle of each face). Exact where float32 ray parity (Open3D's occupancy)
+    misreads points near thin tubes; O(N x faces), compiled."""
+    points = np.ascontiguousarray(points_m, np.float64).reshape(-1, 3)
+    inside = np.empty(len(points), np.bool_)
+    _winding_inside(np.ascontiguousarray(mesh.vertices_m, np.float64), np.ascontiguousarray(mesh.faces, np.int64),
+                    points, inside)
     return inside
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _winding_inside(vertices, faces, points, inside):  # pragma: no cover - compiled
+    for p in numba.prange(len(points)):
+        px, py, pz = points[p, 0], points[p, 1], points[p, 2]
+        total = 0.0
+        for f in range(len(faces)):
+            i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+            ax, ay, az = vertices[i, 0] - px, vertices[i, 1] - py, vertices[i, 2] - pz
+            bx, by, bz = vertices[j, 0] - px, vertices[j, 1] - py, vertices[j, 2] - pz
+            cx, cy, cz = vertices[k, 0] - px, vertices[k, 1] - py, vertices[k, 2] - pz
+            la = np.sqrt(ax * ax + ay * ay + az * az)
+            lb = np.sqrt(bx * bx + by * by + bz * bz)
+            lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+            det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+            den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (bx * cx + by * cy + bz * cz) * la
+                   + (cx * ax + cy * ay + cz * az) * lb)
+            total += np.arctan2(det, den)
+        inside[p] = total / (2 * np.pi) > 0.5
 
 
 def _samples(mesh: Mesh) -> np.ndarray:

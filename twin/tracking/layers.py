@@ -78,7 +78,7 @@ def fit_tumor_layer(image: np.ndarray, box_px: np.ndarray) -> np.ndarray:
     # basis function, stacked: (K, 2 * h * w).
     g_image = np.stack(np.gradient(img[i0:i1, j0:j1].astype(np.float64))).reshape(-1)
     g_basis = np.stack(np.gradient(basis, axis=(1, 2)), axis=1).reshape(len(basis), -1)
-    # Normal equations (K x K) by einsum: no BLAS threads (see regression._one_blas_thread).
+    # Normal equations (K x K) by einsum: no BLAS threads (see twin.blas).
     gram = np.einsum("ij,kj->ik", g_basis, g_basis)
     gram[np.diag_indices_from(gram)] += 1e-9 * max(float(np.trace(gram)), 1e-12)
     coef = np.linalg.solve(gram, np.einsum("ij,j->i", g_basis, g_image))

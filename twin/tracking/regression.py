@@ -64,7 +64,6 @@ History and ablations: experiments/results/notes/regression_training.md.
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -72,6 +71,7 @@ from typing import Literal
 import numpy as np
 import scipy.linalg
 
+from twin.blas import one_blas_thread
 from twin.tracking import lie
 from twin.tracking.backproject import XrayViews, triangulate
 from twin.tracking.failure import FeatureNovelty, LossParams, inside_detector, jumped, probe_offsets, ray_gap_px
@@ -250,27 +250,6 @@ class WindowFeatures:
         return np.stack([corners_px(w.homographies(frame[None])[0]) for w in self.windows])
 
 
-def _blas_controller():
-    """threadpoolctl's view of the loaded BLAS libraries (numpy's and scipy's), made once
-    at import so that its cost is not charged to the first training; None without it."""
-    try:
-        from threadpoolctl import ThreadpoolController
-    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
-        return None
-    return ThreadpoolController()
-
-
-_BLAS = _blas_controller()
-
-
-def _one_blas_thread():
-    """Context limiting BLAS to one thread. The fit's Gram matrix and Cholesky factor are
-    small (m ~ 600): multi-threaded OpenBLAS gains little on them and, on a loaded machine
-    (or beside OpenCV's own threads), its spinning threads stall for many times the work
-    (experiments/results/notes/tracking_performance.md). No-op without threadpoolctl."""
-    return contextlib.nullcontext() if _BLAS is None else _BLAS.limit(limits=1, user_api="blas")
-
-
 def ridge_fit(X: np.ndarray, Y: np.ndarray, ridge: float, intercept: bool) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 2: Omega (m, d) = (X^T X + lambda I)^{-1} X^T Y, lambda = ridge * trace(X_c^T X_c) / m.
     With intercept, X and Y are centred first and the bias (d,) returned; else bias = 0."""
@@ -282,7 +261,7 @@ def ridge_fit(X: np.ndarray, Y: np.ndarray, ridge: float, intercept: bool) -> tu
     else:
         Xf, Yf = X, Y
     X32 = Xf.astype(np.float32)
-    with _one_blas_thread():
+    with one_blas_thread():
         G = (X32.T @ X32).astype(np.float64)  # float32 Gram: faster; lambda keeps it well conditioned
         G[np.diag_indices(m)] += max(lam, 1e-12)
         omega = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G, check_finite=False), Xf.T @ Yf,
@@ -338,7 +317,7 @@ class LieRegression:
         translation[-self.k:] = self.bounds[-self.k:]
         probes = M0 @ lie.exp(lie.hat(-probe_offsets(translation, self.loss.probe_range), self.k))
         probe_features = self.features(images, probes)
-        with _one_blas_thread():
+        with one_blas_thread():
             self.novelty = FeatureNovelty(X[:n], X[n:], probe_features)
 
     def residual_ratio(self, h: np.ndarray) -> float:
@@ -481,7 +460,7 @@ class Regression2DR(_RegressionTracker):
                 self.over = True
                 return _OVER
             self.residual[k] = model.residual_ratio(h)
-            with _one_blas_thread():  # a BLAS-threaded GEMV costs more than it saves here (see _one_blas_thread)
+            with one_blas_thread():  # a BLAS-threaded GEMV costs more than it saves here (see twin.blas)
                 self.novelty[k] = model.novelty.score(h)
             updated.append(M)
         self.M = updated
@@ -547,7 +526,7 @@ class Regression3DR(_RegressionTracker):
             return _OVER
         self.M = M
         self.residual[:] = model.residual_ratio(h)
-        with _one_blas_thread():
+        with one_blas_thread():
             self.novelty[:] = model.novelty.score(h)
         center = M[:3, 3].copy()
         uv = self.pair.project(center)

@@ -20,8 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-import numba
 import numpy as np
+
+from twin.blas import one_blas_thread
 
 ANODE_ANGLE_DEG = 12.0
 """Anode angle of the tube, deg (spekpy's default; kV imaging tubes use 7-16 deg)."""
@@ -77,22 +78,9 @@ def tube_spectrum(kvp: float, filter_mm_al: float, n_bins: int) -> Spectrum:
     return bin_spectrum(k, phi, n_bins)
 
 
-@numba.njit(parallel=True, cache=True, nogil=True, fastmath=False)
-def _transmission(path_m, mu_per_m, weights, water_per_m, out, water_out):  # pragma: no cover - compiled
-    n_mat, n_pix = path_m.shape
-    n_bins = weights.shape[0]
-    for p in numba.prange(n_pix):
-        total = 0.0
-        for b in range(n_bins):
-            a = 0.0
-            for m in range(n_mat):
-                a += mu_per_m[m, b] * path_m[m, p]
-            total += weights[b] * np.exp(-a)
-        out[p] = total
-        water = 0.0
-        for m in range(n_mat):
-            water += water_per_m[m] * path_m[m, p]
-        water_out[p] = water
+CHUNK_PX = 16384
+"""Pixels per block of `transmission`: the block's path lengths (M x 8 bytes each) and exponents
+stay in cache."""
 
 
 def transmission(path_m: np.ndarray, mu_per_m: np.ndarray, weights: np.ndarray,
@@ -101,11 +89,23 @@ def transmission(path_m: np.ndarray, mu_per_m: np.ndarray, weights: np.ndarray,
     sum_m water_per_m[m] L_m (zeros if water_per_m is None).
 
     path_m: (M, ...) path lengths, m; mu_per_m: (M, B), 1/m; weights: (B,); water_per_m: (M,)
-    water-equivalent m per m. Returns two (...) float64 arrays."""
-    flat = np.ascontiguousarray(path_m, np.float64).reshape(len(path_m), -1)
+    water-equivalent m per m. Returns two (...) float64 arrays.
+
+    The exponents a are summed in float64 (BLAS, one thread: twin.blas) and exponentiated in
+    float32, numpy's SIMD exp (4x its float64 exp on an AVX2 machine; this step's cost): T is
+    then within 6e-8 (1 + a) + 1.2e-7 of the float64 value, relative (a's rounding to float32
+    plus the exp's error, < 1 ulp), 1e-6 at the darkest pixels (T ~ 1e-4), two orders below
+    the quantum noise of the brightest pixel (1 / sqrt(photons), photons <= 1e5)."""
+    n_mat = len(path_m)
+    flat = np.ascontiguousarray(path_m, np.float64).reshape(n_mat, -1)
+    mu_t = np.ascontiguousarray(np.asarray(mu_per_m, np.float64).T)
+    w32 = np.asarray(weights, np.float32)
     out = np.empty(flat.shape[1])
-    water = np.empty(flat.shape[1])
-    factors = np.zeros(len(path_m)) if water_per_m is None else np.asarray(water_per_m, np.float64)
-    _transmission(flat, np.ascontiguousarray(mu_per_m, np.float64), np.ascontiguousarray(weights, np.float64),
-                  factors, out, water)
+    with one_blas_thread():
+        for lo in range(0, flat.shape[1], CHUNK_PX):
+            exponent = (mu_t @ flat[:, lo: lo + CHUNK_PX]).astype(np.float32)  # (B, n)
+            np.negative(exponent, out=exponent)
+            np.exp(exponent, out=exponent)
+            out[lo: lo + CHUNK_PX] = w32 @ exponent
+        water = np.zeros(flat.shape[1]) if water_per_m is None else np.asarray(water_per_m, np.float64) @ flat
     return out.reshape(path_m.shape[1:]), water.reshape(path_m.shape[1:])
