@@ -60,6 +60,29 @@ SMALL_BOUND_PX = 3.0
 (section 3); the real tracker scores 0.9-1.7 px on these points, one standing still ~8 px."""
 
 
+GT_ONLY_BASE = """\
+[scenario]
+name = "gt_only"
+duration_s = 0.4
+seed = 3
+gt_rate_hz = 10.0
+[breathing]
+period_s = 2.0
+[phantom]
+resolution = "coarse"
+"""
+GT_ONLY_SWEEP = """\
+[sweep]
+name = "gt_only"
+base = "base.toml"
+[sweep.axes]
+"breathing.tumor_si_mm" = [10.0, 20.0]
+"""
+"""Points of the coarse phantom alone, ~3 s each, for what does not depend on the sensors: what
+crosses Ray (a point's scenario out, its row and files back), a killed sweep's resume. The
+process executor's test shows a sensor run's table bit for bit."""
+
+
 def write_sweep(folder: Path, sweep: str = SMALL, base: str = BASE) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "base.toml").write_text(base)
@@ -237,29 +260,6 @@ def ray_installed():
     return pytest.importorskip("ray", reason="Ray is the optional extra twin[ray]: pip install 'twin[ray]'")
 
 
-GT_ONLY_BASE = """\
-[scenario]
-name = "gt_only"
-duration_s = 0.4
-seed = 3
-gt_rate_hz = 10.0
-[breathing]
-period_s = 2.0
-[phantom]
-resolution = "coarse"
-"""
-GT_ONLY_SWEEP = """\
-[sweep]
-name = "gt_only"
-base = "base.toml"
-[sweep.axes]
-"breathing.tumor_si_mm" = [10.0, 20.0]
-"""
-"""Two points of the coarse phantom alone, ~3 s each: what crosses Ray (a point's scenario out,
-its row and files back) is the same whatever the sensors, and the process executor's test
-shows a sensor run's table bit for bit."""
-
-
 @pytest.mark.slow
 def test_ray_executor_gives_the_serial_table(ray_installed, tmp_path, monkeypatch):
     sweep = load_sweep(write_sweep(tmp_path / "gt_only", GT_ONLY_SWEEP, GT_ONLY_BASE))
@@ -316,7 +316,8 @@ def _finished(out: Path) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_killed_sweep_resumes_losing_nothing_repeating_nothing(tmp_path):
-    path = write_sweep(tmp_path, SMALL.replace('[0.4, 0.8]', '[0.3, 0.5, 0.8]'))  # 6 points
+    path = write_sweep(tmp_path, GT_ONLY_SWEEP.replace("[10.0, 20.0]", "[10.0, 12.0, 14.0, 16.0, 18.0, 20.0]"),
+                       GT_ONLY_BASE)  # 6 points
     out = tmp_path / "out"
     command = [sys.executable, "-c", "from twin.cli import app; app()", "sweep", str(path), "--out", str(out),
                "--executor", "serial"]

@@ -134,12 +134,16 @@ def winding_inside(mesh: Mesh, points_m: np.ndarray) -> np.ndarray:
     misreads points near thin tubes; O(N x faces), compiled."""
     points = np.ascontiguousarray(points_m, np.float64).reshape(-1, 3)
     inside = np.empty(len(points), np.bool_)
-    _winding_inside(np.ascontiguousarray(mesh.vertices_m, np.float64), np.ascontiguousarray(mesh.faces, np.int64),
-                    points, inside)
+    kernel = _winding_inside_threads if len(points) >= WINDING_THREADS_FROM else _winding_inside_one_thread
+    kernel(np.ascontiguousarray(mesh.vertices_m, np.float64), np.ascontiguousarray(mesh.faces, np.int64), points, inside)
     return inside
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+WINDING_THREADS_FROM = 64
+"""Points from which winding_inside runs on numba's threads (below, a thread launch costs more
+than the work: the trees' growth asks one point at a time)."""
+
+
 def _winding_inside(vertices, faces, points, inside):  # pragma: no cover - compiled
     for p in numba.prange(len(points)):
         px, py, pz = points[p, 0], points[p, 1], points[p, 2]
@@ -157,6 +161,10 @@ def _winding_inside(vertices, faces, points, inside):  # pragma: no cover - comp
                    + (cx * ax + cy * ay + cz * az) * lb)
             total += np.arctan2(det, den)
         inside[p] = total / (2 * np.pi) > 0.5
+
+
+_winding_inside_threads = numba.njit(parallel=True, cache=True, nogil=True)(_winding_inside)
+_winding_inside_one_thread = numba.njit(cache=True, nogil=True)(_winding_inside)
 
 
 def _samples(mesh: Mesh) -> np.ndarray:
