@@ -27,22 +27,12 @@ import pytest
 
 from twin.sweep import is_timing_column, load_sweep, read_table, run_sweep
 from conftest import ROOT
+from test_sweep import GT_ONLY_BASE
 
 ray = pytest.importorskip("ray", reason="Ray is the optional extra twin[ray]: pip install 'twin[ray]'")
 
 # A point of ~3 s on two busy cores, nearly all of it building the coarse phantom: no sensor,
-# 0.4 s of breathing; its metrics (the true motion) depend on both axes.
-BASE = """\
-[scenario]
-name = "cluster"
-duration_s = 0.4
-seed = 3
-gt_rate_hz = 10.0
-[breathing]
-period_s = 2.0
-[phantom]
-resolution = "coarse"
-"""
+# 0.4 s of breathing (test_sweep.GT_ONLY_BASE); its metrics (the true motion) depend on both axes.
 SWEEP = """\
 [sweep]
 name = "cluster"
@@ -197,7 +187,7 @@ def _kill_when_running_a_point(node: Node, killed: dict[str, object], stop: thre
 
 
 def test_two_node_cluster_sweep_survives_losing_a_node(cluster, tmp_path, monkeypatch):
-    (tmp_path / "base.toml").write_text(BASE)
+    (tmp_path / "base.toml").write_text(GT_ONLY_BASE)
     (tmp_path / "sweep.toml").write_text(SWEEP)
     sweep = load_sweep(tmp_path / "sweep.toml")
     n_points = len(sweep.points())
