@@ -2,8 +2,8 @@
 
 Multi-threaded OpenBLAS gains little on products of a few hundred rows or a few channels,
 and on a loaded machine (or beside numba's, Open3D's or OpenCV's own threads) its spinning
-threads stall for many times the work (experiments/results/notes/tracking_performance.md;
-the X-ray transmission's 8 x 11 by 11 x 16k blocks: 3x slower with OpenBLAS's threads).
+threads stall for many times the work (experiments/results/notes/tracking_performance.md and
+xray_pair_speed.md: the X-ray transmission's 8 x 11 by 11 x 16k blocks).
 """
 
 from __future__ import annotations

@@ -102,9 +102,9 @@ def corrupt_intensity(relative: np.ndarray, cfg: XrayConfig, rng: np.random.Gene
 POISSON_SLICES = 2
 """The full-physics quantum noise is drawn in this many slices of the image, each from its own
 child stream of the frame's generator (Generator.spawn), at once on as many threads (numpy's
-generators release the GIL while they fill an array): 15 vs 20 ms for a 512^2 pair on two cores.
-Each count is still an exact Poisson draw; the slice count is fixed, so the images do not depend
-on the machine's cores."""
+generators release the GIL while they fill an array; the draw is the costliest step of the
+detector: experiments/results/notes/xray_pair_speed.md). Each count is still an exact Poisson
+draw; the slice count is fixed, so the images do not depend on the machine's cores."""
 _POISSON_POOL = ThreadPoolExecutor(POISSON_SLICES, thread_name_prefix="poisson")
 
 

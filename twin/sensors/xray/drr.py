@@ -45,9 +45,9 @@ GUARD_PX = 2.0**14
 MIN_DEPTH_M = 0.02
 """Closest a vertex may be to a source along its central ray, m."""
 BAND_ROWS = 32
-"""Detector rows per band, a thread's unit of work: a face is set up once per band it touches
-(1.2 bands a face at 32 rows on the 512^2 thorax, 1.8 at 8); 16 bands a view at 512 px keep two
-threads even (measured: 8 rows 38 ms, 16 23, 32 22, 64 23 ms for the kernel's 2 threads)."""
+"""Detector rows per band, a thread's unit of work: a face is set up once per band it touches, so
+taller bands cost less setup, and 16 bands a view at 512 px still keep two threads even
+(experiments/results/notes/xray_pair_speed.md)."""
 
 
 class XrayGeometryError(ValueError):

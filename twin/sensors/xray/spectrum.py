@@ -92,7 +92,8 @@ def transmission(path_m: np.ndarray, mu_per_m: np.ndarray, weights: np.ndarray,
     water-equivalent m per m. Returns two (...) float64 arrays.
 
     The exponents a are summed in float64 (BLAS, one thread: twin.blas) and exponentiated in
-    float32, numpy's SIMD exp (4x its float64 exp on an AVX2 machine; this step's cost): T is
+    float32, numpy's SIMD exp (several times its float64 one without AVX-512; the exp is this
+    step's cost: experiments/results/notes/xray_pair_speed.md): T is
     then within 6e-8 (1 + a) + 1.2e-7 of the float64 value, relative (a's rounding to float32
     plus the exp's error, < 1 ulp), 1e-6 at the darkest pixels (T ~ 1e-4), two orders below
     the quantum noise of the brightest pixel (1 / sqrt(photons), photons <= 1e5)."""
