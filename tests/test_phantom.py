@@ -292,3 +292,19 @@ def test_mujoco_model_is_the_configured_flex(phantom):
     free_mass = m.body_mass[m.flex_vertbodyid[~phantom.tet.pinned]].sum()
     total = ph.density_kg_m3 * phantom.tet.volume_m3()
     assert free_mass == pytest.approx(total * (~phantom.tet.pinned).mean(), rel=1e-6)
+
+
+def test_anatomy_is_built_once_per_configs_and_stream():
+    """The same configs and rng state give the same (read-only) meshes, once built, and leave the
+    rng where the build left it; another stream draws another tumor."""
+    cfg, tumor = PhantomConfig(resolution="coarse", lung_trees=False), TumorConfig(shape="polytope")
+    first_rng, second_rng = np.random.default_rng(5), np.random.default_rng(5)
+    first = build_anatomy(cfg, tumor, first_rng)
+    second = build_anatomy(cfg, tumor, second_rng)
+    assert second.organs["tumor"].vertices_m is first.organs["tumor"].vertices_m
+    assert second_rng.bit_generator.state == first_rng.bit_generator.state != np.random.default_rng(5).bit_generator.state
+    assert first_rng.random() == second_rng.random()
+    with pytest.raises(ValueError, match="read-only"):
+        first.organs["skin"].vertices_m[0, 0] = 1.0
+    other = build_anatomy(cfg, tumor, np.random.default_rng(6))
+    assert not np.array_equal(other.organs["tumor"].vertices_m, first.organs["tumor"].vertices_m)

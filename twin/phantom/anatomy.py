@@ -21,7 +21,9 @@ inside the skin, except the tumor, which lies inside its lung (tests check all o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from collections import OrderedDict
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -707,9 +709,37 @@ def tumor_mesh(cfg: TumorConfig, rng: np.random.Generator) -> Mesh:
 
 
 
+ANATOMY_CACHE_SIZE = 8
+"""Anatomies kept per process (a few MB each)."""
+_BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
+
+
 def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
     """All rest meshes in the bed frame; ScenarioError if the tumor does not fit its lung (3 mm
-    margin, checked on the lung's mesh)."""
+    margin, checked on the lung's mesh).
+
+    Built once per process for the same configs and rng state (the points of a sweep, a scene run
+    twice, share one build, most of it the lung trees' growth): the meshes' arrays are read-only,
+    and a cached anatomy leaves rng where the build would have."""
+    key = json.dumps([phantom.model_dump(mode="json"), tumor.model_dump(mode="json"), rng.bit_generator.state],
+                     sort_keys=True, default=str)
+    if key not in _BUILT:
+        anatomy = _build_anatomy(phantom, tumor, rng)
+        for mesh in (*anatomy.organs.values(), anatomy.tumor_body):
+            mesh.vertices_m.flags.writeable = False
+            mesh.faces.flags.writeable = False
+        anatomy.tumor_center_m.flags.writeable = False
+        _BUILT[key] = anatomy, rng.bit_generator.state
+        while len(_BUILT) > ANATOMY_CACHE_SIZE:
+            _BUILT.popitem(last=False)
+    anatomy, after = _BUILT[key]
+    _BUILT.move_to_end(key)
+    rng.bit_generator.state = after
+    return replace(anatomy, organs=dict(anatomy.organs), lungs=dict(anatomy.lungs))
+
+
+def _build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
+    """build_anatomy's work."""
     torso = Torso(phantom.length_mm / 1000, phantom.width_mm / 1000, phantom.depth_mm / 1000)
     th = Thorax(torso)
     organs = {"skin": torso.skin_mesh()}

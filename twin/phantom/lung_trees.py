@@ -321,9 +321,8 @@ def _tube(start: np.ndarray, end: np.ndarray, radius_m: float) -> manifold3d.Man
 
 
 def to_manifold(mesh: Mesh) -> manifold3d.Manifold:
-    """A closed Mesh as a manifold3d solid (float64 vertices)."""
-    m = manifold3d.Manifold(manifold3d.Mesh64(np.ascontiguousarray(mesh.vertices_m, np.float64),
-                                              np.ascontiguousarray(mesh.faces, np.uint64)))
+    """A closed Mesh as a manifold3d solid (float64 vertices; copies: manifold3d takes no read-only array)."""
+    m = manifold3d.Manifold(manifold3d.Mesh64(np.array(mesh.vertices_m, np.float64), np.array(mesh.faces, np.uint64)))
     if m.status() != manifold3d.Error.NoError:
         raise ValueError(f"mesh is not a closed manifold ({m.status()}); the trees need closed organs")
     return m
