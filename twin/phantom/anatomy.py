@@ -22,6 +22,7 @@ inside the skin, except the tumor, which lies inside its lung (tests check all o
 from __future__ import annotations
 
 import json
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 
@@ -712,6 +713,7 @@ def tumor_mesh(cfg: TumorConfig, rng: np.random.Generator) -> Mesh:
 ANATOMY_CACHE_SIZE = 8
 """Anatomies kept per process (a few MB each)."""
 _BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
+_BUILD_LOCK = threading.Lock()
 
 
 def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
@@ -723,17 +725,18 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
     and a cached anatomy leaves rng where the build would have."""
     key = json.dumps([phantom.model_dump(mode="json"), tumor.model_dump(mode="json"), rng.bit_generator.state],
                      sort_keys=True, default=str)
-    if key not in _BUILT:
-        anatomy = _build_anatomy(phantom, tumor, rng)
-        for mesh in (*anatomy.organs.values(), anatomy.tumor_body):
-            mesh.vertices_m.flags.writeable = False
-            mesh.faces.flags.writeable = False
-        anatomy.tumor_center_m.flags.writeable = False
-        _BUILT[key] = anatomy, rng.bit_generator.state
-        while len(_BUILT) > ANATOMY_CACHE_SIZE:
-            _BUILT.popitem(last=False)
-    anatomy, after = _BUILT[key]
-    _BUILT.move_to_end(key)
+    with _BUILD_LOCK:  # one build at a time: threads asking for the same anatomy wait for it
+        if key not in _BUILT:
+            anatomy = _build_anatomy(phantom, tumor, rng)
+            for mesh in (*anatomy.organs.values(), anatomy.tumor_body):
+                mesh.vertices_m.flags.writeable = False
+                mesh.faces.flags.writeable = False
+            anatomy.tumor_center_m.flags.writeable = False
+            _BUILT[key] = anatomy, rng.bit_generator.state
+            while len(_BUILT) > ANATOMY_CACHE_SIZE:
+                _BUILT.popitem(last=False)
+        anatomy, after = _BUILT[key]
+        _BUILT.move_to_end(key)
     rng.bit_generator.state = after
     return replace(anatomy, organs=dict(anatomy.organs), lungs=dict(anatomy.lungs))
 
