@@ -153,9 +153,10 @@ def _rasterize(xs, ys, inv_depth, faces, channel, weight, start, band_faces, n_t
     faces: (F, 3) int32; channel: (F, K) int64, the channels each face adds to (-1: none, the
     used ones first); weight: (F, K) float64 their weights; start, band_faces: each band's faces
     (`_bin_faces`); length_per_depth: (V, H, W) each pixel's ray length per depth along the central
-    ray, the factor a band's rows get once its faces are in; out: (C, V, H, W) float64, accumulated. Thread t takes the jobs t, t + n_threads,
-    ... of view * n_bands + band: each writes its own rows, its faces in face order, so every pixel sums
-    its faces in the same order whatever the thread count. A face with one channel adds
+    ray, the factor a band's rows get once its faces are in; out: (C, V, H, W) float64, accumulated.
+    Thread t takes the jobs t, t + n_threads, ... of view * n_bands + band: each writes its own
+    rows, its faces in face order, so every pixel sums its faces in the same order whatever the
+    thread count. A face with one channel adds
     w / (1/depth), one with several w * depth to each (so that a two-channel scene sums exactly
     as the former two-image kernel did).
     """
