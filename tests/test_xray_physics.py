@@ -289,3 +289,29 @@ def test_sliced_poisson_draws_exact_poisson_counts(mean):
     assert np.array_equal(counts, again)
     halves = counts.reshape(POISSON_SLICES, -1)
     assert not np.array_equal(halves[0], halves[1])
+
+
+def _poisson_sum_in_child(queue):
+    from twin.sensors.xray.detector import sliced_poisson
+
+    queue.put(int(sliced_poisson(np.full(4096, 5.0), np.random.default_rng(0)).sum()))
+
+
+def test_sliced_poisson_works_in_a_forked_child():
+    """A process forked after the parent drew (its threads started) draws too, the same counts: a
+    thread pool copied from the parent would wait for threads the child does not have."""
+    import multiprocessing
+
+    from twin.sensors.xray.detector import sliced_poisson
+
+    parent = int(sliced_poisson(np.full(4096, 5.0), np.random.default_rng(0)).sum())
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_poisson_sum_in_child, args=(queue,))
+    child.start()
+    child.join(60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive, "the forked child's Poisson draw never finished"
+    assert queue.get(timeout=5) == parent

@@ -15,12 +15,14 @@ pixel never becomes infinite. More attenuation is brighter, as in DRRs.
 
 With the polyenergetic physics the intensity is the primary plus scatter, I = photons (P + S),
 and the panel adds its electronic noise to the counts, N <- N + Normal(0, electronic_noise_quanta),
-before the log (`corrupt_intensity`; N drawn in slices on two threads, `sliced_poisson`). Without scatter and electronic noise the chain above runs
-unchanged (`corrupt`), so energy_bins = 1 gives today's images bit for bit.
+before the log (`corrupt_intensity`; N drawn in slices on two threads, `sliced_poisson`). Without
+scatter and electronic noise the chain above runs unchanged (`corrupt`), so energy_bins = 1 gives
+today's images bit for bit.
 """
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -105,7 +107,16 @@ child stream of the frame's generator (Generator.spawn), at once on as many thre
 generators release the GIL while they fill an array; the draw is the costliest step of the
 detector: experiments/results/notes/xray_pair_speed.md). Each count is still an exact Poisson
 draw; the slice count is fixed, so the images do not depend on the machine's cores."""
-_POISSON_POOL = ThreadPoolExecutor(POISSON_SLICES, thread_name_prefix="poisson")
+_poisson_pool: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _threads() -> ThreadPoolExecutor:
+    """This process's pool for the slices (a forked child gets its own: the parent's threads are not
+    in it, and a pool copied from the parent would wait for them forever)."""
+    global _poisson_pool
+    if _poisson_pool is None or _poisson_pool[0] != os.getpid():
+        _poisson_pool = os.getpid(), ThreadPoolExecutor(POISSON_SLICES, thread_name_prefix="poisson")
+    return _poisson_pool[1]
 
 
 def sliced_poisson(mean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -118,7 +129,8 @@ def sliced_poisson(mean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     def draw(k: int, child: np.random.Generator) -> None:
         counts[ends[k]: ends[k + 1]] = child.poisson(flat[ends[k]: ends[k + 1]])
 
-    for job in [_POISSON_POOL.submit(draw, k, child) for k, child in enumerate(rng.spawn(POISSON_SLICES))]:
+    pool = _threads()
+    for job in [pool.submit(draw, k, child) for k, child in enumerate(rng.spawn(POISSON_SLICES))]:
         job.result()
     return counts.reshape(np.shape(mean))
 
