@@ -93,10 +93,11 @@ def transmission(path_m: np.ndarray, mu_per_m: np.ndarray, weights: np.ndarray,
 
     The exponents a are summed in float64 (BLAS, one thread: twin.blas) and exponentiated in
     float32, numpy's SIMD exp (several times its float64 one without AVX-512; the exp is this
-    step's cost: experiments/results/notes/xray_pair_speed.md): T is
-    then within 6e-8 (1 + a) + 1.2e-7 of the float64 value, relative (a's rounding to float32
-    plus the exp's error, < 1 ulp), 1e-6 at the darkest pixels (T ~ 1e-4), two orders below
-    the quantum noise of the brightest pixel (1 / sqrt(photons), photons <= 1e5)."""
+    step's cost: experiments/results/notes/xray_pair_speed.md), and the B terms summed in float32:
+    T is within 6e-8 (1 + a + B) + 1.2e-7 of the float64 value, relative (a's rounding to float32,
+    the exp's error, < 1 ulp, the sum's), about 1e-6 at the darkest pixels (T ~ 1e-4; 3.5e-7
+    measured on the default thorax), more than three orders below the quantum noise of the
+    brightest pixel (1 / sqrt(photons), photons <= 1e5)."""
     n_mat = len(path_m)
     flat = np.ascontiguousarray(path_m, np.float64).reshape(n_mat, -1)
     mu_t = np.ascontiguousarray(np.asarray(mu_per_m, np.float64).T)
