@@ -7,7 +7,7 @@ organ's faces is mu_organ - mu_parent, gives sum_k (mu_k - mu_parent(k)) L_k, th
 line integral of the piecewise-constant attenuation (an inner organ replaces the outer
 one's mu). No voxels: the only approximation is the meshes themselves.
 
-Method: a scanline rasterizer on the CPU (numba, one thread per band of rows), one ray per
+Method: a scanline rasterizer on the CPU (numba, bands of rows dealt to the threads), one ray per
 pixel center, for every view at once:
 
 * Vertices are projected with the view's P and snapped to a fixed-point grid of
@@ -22,7 +22,7 @@ pixel center, for every view at once:
   and turned into distance along each pixel's ray by a per-pixel factor at the end.
 * The detector's rows are split in bands of BAND_ROWS, and each face is listed, in face
   order, in the bands its rows touch (a counting sort per view). The bands are dealt out to
-  the threads; a band's faces then write only into its rows, which stay in cache, and each
+  the threads; a thread sets up only its bands' faces, each writes only its band's rows, and each
   pixel sums its faces in face order: no reduction, and the result does not depend on the
   thread count. Nothing is built per frame but the projected vertices and the bands' lists:
   the deforming phantom costs what a rigid one does.
