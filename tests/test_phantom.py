@@ -29,7 +29,7 @@ def _occupancy(mesh, points, tree=False):
     inside = scene.compute_occupancy(o3d.core.Tensor(points.astype(np.float32)), nsamples=3).numpy() > 0.5
     # Open3D's float32 ray parity misreads a few points far from a lung tree's thin tubes: confirm
     # its (few) inside points by the exact winding number. (Confirming the skin's and lungs' too,
-    # nearly all truly inside, cost 3 of this test's 3.5 minutes a lobe.)
+    # nearly all truly inside, took ~165 of this test's 178 s a lobe, measured alone.)
     if tree and inside.sum() < 20_000:
         inside[inside] = winding_inside(mesh, points[inside])
     return inside
