@@ -10,6 +10,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
+from scipy.ndimage import binary_dilation, generate_binary_structure
 
 from twin.camera import depth_to_points
 from twin.config import ScenarioError, parse_scenario
@@ -34,6 +35,11 @@ from twin.sensors.cross_calibration import marker_mask
 from twin.surface.cloud import CloudScene, DepthFrame, fuse
 
 K = KINECT_V2
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Pixels within `radius` 4-neighbour steps of the mask (scipy: independent of twin's kernels)."""
+    return binary_dilation(mask, structure=generate_binary_structure(2, 1), iterations=radius) if radius else mask
 
 
 def plane_mesh(point: np.ndarray, normal: np.ndarray, half_size_m: float = 3.0) -> Mesh:
@@ -219,7 +225,7 @@ def test_color_separates_skin_bed_and_markers(phantom_rig, state):
     border = np.zeros(lab.shape, bool)
     border[:, 1:] |= lab[:, 1:] != lab[:, :-1]
     border[1:] |= lab[1:] != lab[:-1]
-    inner = ~tof_noise._dilate(border, 2)
+    inner = ~_dilate(border, 2)
     rgb = capture.color.astype(int)
     found = marker_mask(capture.color)
     assert np.array_equal(found[inner], (lab >= LABEL_MARKER0)[inner])
@@ -324,13 +330,67 @@ def test_flying_pixels_sit_between_the_surfaces_of_a_step():
     assert share == pytest.approx(tof_noise.FLYING_PIXEL_PROB, abs=0.06)
 
 
+def _edges_numpy(d: np.ndarray, jump_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The largest step to a valid 4-neighbour (first of right, left, down, up on ties), in numpy."""
+    valid = d > 0
+    pad = np.pad(d, 1)
+    step, other = np.zeros_like(d), np.zeros_like(d)
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        there = pad[1 + dv:1 + dv + d.shape[0], 1 + du:1 + du + d.shape[1]]
+        jump = np.where(valid & (there > 0), np.abs(there - d), 0)
+        better = jump > step
+        step, other = np.where(better, jump, step), np.where(better, there, other)
+    mask = step > np.float32(jump_m)
+    return mask, np.where(mask, other, 0)
+
+
+def test_compiled_edges_band_and_incidence_match_numpy(phantom_rig, state):
+    # twin.sensors.tof_kernels against plain numpy on a rendered torso frame: the same pixels
+    # exactly (integer and comparison results), cos(incidence) to float32 rounding.
+    from twin.sensors import tof_kernels
+
+    clean, truth = phantom_rig.render(state, 0)
+    depth = clean.depth_m
+    mask, other = tof_noise.edges(depth)
+    ref_mask, ref_other = _edges_numpy(depth, tof_noise.EDGE_JUMP_M)
+    assert mask.sum() > 100 and np.array_equal(mask, ref_mask) and np.array_equal(other, ref_other)
+    tie = np.array([[0.5, 1.0, 1.5]], np.float32)           # equal steps left and right: the right one
+    assert tof_noise.edges(tie)[1][0, 1] == _edges_numpy(tie, tof_noise.EDGE_JUMP_M)[1][0, 1] == 1.5
+    v, u = tof_kernels.band_pixels(mask, depth, 2)
+    ref_v, ref_u = np.nonzero(_dilate(mask, 2) & (depth > 0))
+    assert np.array_equal(v, ref_v) and np.array_equal(u, ref_u)
+    # cos = z / (|n'| |r|), n' = (fx z_u, fy z_v, z + x fx z_u + y fy z_v), z_u = -z^2 (1/z)_u with
+    # the one-sided difference of 1/z of smaller magnitude between valid pixels (float32, as numpy
+    # writes it): equal to float32 rounding.
+    valid = depth > 0
+    inv = np.where(valid, 1 / np.where(valid, depth, 1), 0).astype(np.float32)
+    grads = []
+    for axis in (1, 0):
+        pad_inv = np.pad(inv, 1, constant_values=0)
+        pad_ok = np.pad(valid, 1)
+        sl = [slice(1, -1), slice(1, -1)]
+        ahead, behind = list(sl), list(sl)
+        ahead[axis], behind[axis] = slice(2, None), slice(None, -2)
+        fwd = np.where(valid & pad_ok[tuple(ahead)], pad_inv[tuple(ahead)] - inv, np.float32(1e6))
+        bwd = np.where(valid & pad_ok[tuple(behind)], inv - pad_inv[tuple(behind)], np.float32(1e6))
+        g = np.where(np.abs(fwd) < np.abs(bwd), fwd, bwd)
+        grads.append(np.where(np.abs(g) >= 1e6, np.float32(0), -depth * depth * g))
+    r = phantom_rig.rays
+    nx, ny = np.float32(K.fx_px) * grads[0], np.float32(K.fy_px) * grads[1]
+    nz = depth + r[..., 0] * nx + r[..., 1] * ny
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.where(valid, np.minimum(depth / np.sqrt((nx * nx + ny * ny + nz * nz)
+                                                          * (r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1] + 1)), 1), 0)
+    assert np.abs(truth.cos_incidence - cos).max() <= 2 * np.finfo(np.float32).eps
+
+
 def test_lateral_jitter_moves_edges_only_and_the_color_follows():
     rig, (clean, truth) = _step_scene(("lateral",))
     with rig:
         noisy = rig.corrupt(clean, truth, np.random.default_rng(5))
     changed = noisy.depth_m != clean.depth_m
     edge, _ = tof_noise.edges(clean.depth_m)
-    near_edge = tof_noise._dilate(edge, tof_noise.LATERAL_BAND_PX)
+    near_edge = _dilate(edge, tof_noise.LATERAL_BAND_PX)
     assert changed.any() and not (changed & ~near_edge).any()
     d = noisy.depth_m[changed]
     # a jittered pixel reports one of the two surfaces, never a depth in between
@@ -352,7 +412,7 @@ def test_interference_adds_noise_where_both_units_light_the_surface():
     ratio = (noisy.depth_m - clean.depth_m) / np.where(clean.depth_m > 0, model, 1.0)
     # the second unit sees x > 0.9 - 0.84 = 0.06 m of the wall: the right part of camera 0's image
     assert 0.2 < lit[clean.depth_m > 0].mean() < 0.8
-    inner = tof_noise._dilate(~lit, 3)                         # away from the mask border
+    inner = _dilate(~lit, 3)                         # away from the mask border
     assert np.std(ratio[lit & ~inner]) == pytest.approx(np.sqrt(1 + tof_noise.INTERFERENCE_GAIN ** 2), rel=0.1)
     assert np.std(ratio[~lit & (clean.depth_m > 0)]) == pytest.approx(1.0, rel=0.1)
 

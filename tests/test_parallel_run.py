@@ -108,3 +108,45 @@ def test_a_failing_lane_stops_the_run_with_its_error(fail_at):
     with pytest.raises(ValueError, match=f"observation {fail_at} failed"):
         sample(phantom, [failing], parallel=True)
     assert failing.taken == fail_at  # in order up to the failure, nothing after it
+
+
+class _Summing:
+    """A consumer for twin.run.consumer_process: sums its frames; fails on a negative one."""
+
+    def __init__(self, start: int):
+        self.total, self.finished = start, False
+
+    def push(self, frame: int) -> None:
+        if frame < 0:
+            raise ValueError(f"frame {frame} is negative")
+        self.total += frame
+
+    def finish(self) -> None:
+        self.finished = True
+
+
+def test_a_consumer_process_returns_its_object_and_its_stage_times():
+    from twin.run.consumer_process import QUEUE_FRAMES, ConsumerProcess
+    from twin.stages import CLOCK
+
+    before = CLOCK.totals().get("test.consume", {"calls": 0})["calls"]
+    child = ConsumerProcess(_Summing, 5, stage_name="test.consume")
+    for frame in range(3 * QUEUE_FRAMES):  # more than the queue holds: push waits, loses nothing
+        child.push(frame)
+    consumer = child.finish()
+    n = 3 * QUEUE_FRAMES
+    assert consumer.finished and consumer.total == 5 + n * (n - 1) // 2
+    assert CLOCK.totals()["test.consume"]["calls"] == before + n  # the child's stage times came back
+
+
+def test_a_failing_consumer_process_raises_its_error_in_the_parent():
+    from twin.run.consumer_process import ConsumerProcess
+
+    child = ConsumerProcess(_Summing, 0, stage_name="test.consume")
+    child.push(1)
+    child.push(-2)
+    with pytest.raises(ValueError, match="frame -2 is negative"):
+        for _ in range(1000):  # the error arrives at a later push or, at the latest, at finish
+            child.push(1)
+        child.finish()
+    child.close()

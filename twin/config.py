@@ -40,8 +40,9 @@ class ScenarioMeta(Frozen):
     The skin is most of the ground truth (~10 MB per second at 50 Hz): lower it for long runs."""
     parallel: bool = True
     """Run the sensors on threads beside the phantom's stepping (twin.run.sensors.sample):
-    the Kinect's noise, the surface front end and the X-ray pair overlap the simulation. The
-    results are the same bit for bit either way; false runs everything on one thread."""
+    the Kinect's noise and the X-ray pair overlap the simulation, and the surface front end runs
+    in a process of its own (twin.run.consumer_process). The results are the same bit for bit
+    either way; false runs everything on one thread."""
 
     @property
     def skin_every(self) -> int:

@@ -31,6 +31,14 @@ class StageClock:
             entry[0] += seconds
             entry[1] += 1
 
+    def merge(self, totals: dict[str, dict[str, float]]) -> None:
+        """Add another clock's `totals()` (a child process's stages) to this one."""
+        with self._lock:
+            for name, entry in totals.items():
+                mine = self._totals.setdefault(name, [0.0, 0])
+                mine[0] += entry["s"]
+                mine[1] += entry["calls"]
+
     def reset(self) -> None:
         with self._lock:
             self._totals.clear()

@@ -7,7 +7,8 @@ to a sensor's frames there and may add samplers of its own, such as a planning c
 and after the simulation calls `run`, which returns the estimates.npz arrays and its metrics
 section (scored by twin.scoring against the truth the runner hands it). A pipeline that
 cannot run on this input raises one of its `input_errors`: the run keeps everything else,
-the section holds only the `error`, and the run's status names it.
+the section holds only the `error`, and the run's status names it. A pipeline's optional
+`close()` is called when the simulation ends, also when it fails (a process to end).
 """
 
 from __future__ import annotations
@@ -178,6 +179,8 @@ class SurfacePipeline:
         self.scenario = scenario
         self.input_errors = (SurfaceInputError,)
         self.front = None
+        """The front end (twin.surface.pipeline.SurfaceFrontEnd); in a parallel run, set at `finish`."""
+        self._process = None
         self.planning: PlanningSampler | None = None
         self.arrays: dict[str, np.ndarray] | None = None
         """Its estimates.npz arrays once run (the hybrid loop's surface surrogate)."""
@@ -189,13 +192,29 @@ class SurfacePipeline:
         kinect = sim.sensors["kinect"]
         scene = CloudScene(world_from_cam=kinect.world_from_cam_est, K=kinect.rig.intrinsics.K,
                            bed_shift_m=sim.bed_shift_m)
-        self.front = SurfaceFrontEnd(scene, FrontEndParams.from_config(self.scenario.surface, self.scenario.kinect.rate_hz))
-        kinect.consumers.append(timed(self.front.push, "surface.front_end"))
+        params = FrontEndParams.from_config(self.scenario.surface, self.scenario.kinect.rate_hz)
+        if sim.parallel:  # beside the simulation on the other core (the result is the same bit for bit)
+            from twin.run.consumer_process import ConsumerProcess
+
+            self._process = ConsumerProcess(SurfaceFrontEnd, scene, params, stage_name="surface.front_end")
+            kinect.consumers.append(timed(self._process.push, "surface.send"))
+        else:
+            self.front = SurfaceFrontEnd(scene, params)
+            kinect.consumers.append(timed(self.front.push, "surface.front_end"))
         self.planning = PlanningSampler(self.scenario, rng)
         return [self.planning]
 
     def finish(self) -> None:
-        self.front.finish()
+        if self._process is not None:
+            self.front, self._process = self._process.finish(), None
+        else:
+            self.front.finish()
+
+    def close(self) -> None:
+        """End the front end's process if the run stopped before `finish`."""
+        if self._process is not None:
+            self._process.close()
+            self._process = None
 
     def run(self, sim: Simulation, truth: dict[str, np.ndarray], rng: np.random.Generator,
             recorder) -> tuple[dict[str, np.ndarray], dict]:

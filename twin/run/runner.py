@@ -163,6 +163,8 @@ class Simulation:
     set-up knowledge a pipeline may use (the couch is where the plan put it)."""
     pipelines: list = field(default_factory=list)
     """The scenario's pipelines (twin.run.pipelines), in registration order."""
+    parallel: bool = False
+    """Whether the run's lanes work beside the phantom's stepping (pipelines may use a process)."""
     sensor_metrics: dict[str, dict] = field(default_factory=dict)
     """Each sensor's metrics.json section (`section` of its sampler), taken before the sensors
     close (the Kinect's scores the cross-calibration by rendering)."""
@@ -191,8 +193,9 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     in chunks of about `chunk_bytes` per array (twin.store); otherwise they stay in memory.
     The stores are closed when the simulation ends, also when it fails.
 
-    parallel: the sensors' lanes on threads beside the phantom's stepping (twin.run.sensors.sample;
-    the same results bit for bit); None takes the scenario's `scenario.parallel`."""
+    parallel: the sensors' lanes on threads beside the phantom's stepping (twin.run.sensors.sample)
+    and a pipeline's consumer in a process where it has one (twin.run.pipelines; the same results
+    bit for bit); None takes the scenario's `scenario.parallel`."""
     meta = scenario.scenario
     parallel = meta.parallel if parallel is None else parallel
     setup_started = time.perf_counter()
@@ -210,7 +213,7 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
         sim = Simulation(
             gt=GroundTruthLog(phantom, np.arange(0.0, meta.duration_s + 1e-9, 1.0 / meta.gt_rate_hz), recorder,
                               skin_every=meta.skin_every, store=store(gt_store)),
-            sensors={}, bed_shift_m=phantom.bed_shift_m)
+            sensors={}, bed_shift_m=phantom.bed_shift_m, parallel=parallel)
         sensor_rngs = streams.sensors.spawn(SENSOR_STREAMS)
         for entry in SENSORS:
             if sensors and getattr(scenario, entry.table) is not None:
@@ -238,8 +241,8 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
             with stage("sensors.metrics"):  # the Kinect-NDI cross-calibration's scoring renders
                 sim.sensor_metrics = {sampler.section: sampler.metrics() for sampler in sim.sensors.values()}
         finally:
-            for sampler in sim.sensors.values():
-                close = getattr(sampler, "close", None)
+            for part in (*sim.sensors.values(), *sim.pipelines):
+                close = getattr(part, "close", None)
                 if close is not None:
                     close()
     finally:

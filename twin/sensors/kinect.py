@@ -58,8 +58,8 @@ from pydantic import Field, model_validator
 from twin.camera import Intrinsics
 from twin.geometry import look_at, transform_points
 from twin.schema import Frozen, ScenarioError
-from twin.sensors import tof_noise
-from twin.sensors.tof_noise import Illuminator, ToFNoiseConfig, depth_gradients, valid_box
+from twin.sensors import tof_kernels, tof_noise
+from twin.sensors.tof_noise import Illuminator, ToFNoiseConfig, valid_box
 
 if TYPE_CHECKING:  # twin.phantom imports twin.config, which imports this module's configs
     from twin.phantom.state import Mesh, PhantomState
@@ -275,17 +275,9 @@ def incidence(depth_m: np.ndarray, intrinsics: Intrinsics, rays: np.ndarray) -> 
     z = depth_m[rows, cols]
     if z.size == 0:
         return cos
-    zu, zv = depth_gradients(z)
-    r = rays[rows, cols]
-    fx, fy = np.float32(intrinsics.fx_px), np.float32(intrinsics.fy_px)
-    nx = fx * zu
-    ny = fy * zv
-    nz = z + r[..., 0] * nx + r[..., 1] * ny
-    norm2 = nx * nx + ny * ny + nz * nz
-    ray2 = r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1] + np.float32(1.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c = z / np.sqrt(norm2 * ray2)
-    cos[rows, cols] = np.where(z > 0, np.minimum(c, np.float32(1.0)), np.float32(0.0))
+    # n' = (fx z_u, fy z_v, z + x_n fx z_u + y_n fy z_v) (sign aside); cos = z / (|n'| |r|), at most 1
+    cos[rows, cols] = tof_kernels.incidence(np.ascontiguousarray(z, np.float32), np.ascontiguousarray(rays[rows, cols]),
+                                            np.float32(intrinsics.fx_px), np.float32(intrinsics.fy_px))
     return cos
 
 

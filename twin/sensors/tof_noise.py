@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twin.geometry import transform_points
 from twin.schema import Frozen
+from twin.sensors import tof_kernels
 
 # --- configuration ---------------------------------------------------------------------------
 
@@ -157,34 +157,6 @@ class Illuminator:
     """(H, W) float32 clean z-depth of that unit, 0 where nothing."""
 
 
-def depth_gradients(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """dz/du, dz/dv (float32, same shape) of a depth image.
-
-    Differences are taken on inverse depth, which is linear in the pixel coordinates on
-    any plane (z = d / (a x + b y + c)), so they are exact on planes; per pixel the one-sided
-    difference of smaller magnitude is used (at a depth edge that is the pixel's own
-    surface, never the step); a neighbour with depth 0 is never used (0 where neither side
-    is usable). z_u = -z^2 (1/z)_u.
-    """
-    h, w = z.shape
-    valid = z > 0
-    inv = np.where(valid, np.float32(1.0) / np.where(valid, z, np.float32(1.0)), np.float32(0.0))
-    big = np.float32(1e6)
-    out = []
-    for axis in (1, 0):
-        fwd = np.full((h, w), big, np.float32)
-        bwd = np.full((h, w), big, np.float32)
-        a, b = (slice(None), slice(1, None)), (slice(None), slice(None, -1))
-        if axis == 0:
-            a, b = (slice(1, None), slice(None)), (slice(None, -1), slice(None))
-        d = np.where(valid[a] & valid[b], inv[a] - inv[b], big)
-        fwd[b] = d
-        bwd[a] = d
-        g = np.where(np.abs(fwd) < np.abs(bwd), fwd, bwd)
-        out.append(np.where(np.abs(g) >= big, np.float32(0.0), -z * z * g))
-    return out[0], out[1]
-
-
 def normals_from_gradients(z: np.ndarray, zu: np.ndarray, zv: np.ndarray, x_n: np.ndarray, y_n: np.ndarray,
                            fx_px: float, fy_px: float) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals facing the camera (..., 3) and cos(incidence) (...) from depth and its gradients.
@@ -208,35 +180,9 @@ def edges(depth_m: np.ndarray, jump_m: float = EDGE_JUMP_M) -> tuple[np.ndarray,
     Returns (mask (H, W) bool, other_m (H, W) float32): other_m is the 4-neighbour depth
     with the largest step (0 where no edge). A step to an invalid (0) neighbour is not an
     edge: a pixel half on the background mixes with no return and keeps its phase.
+    Compiled: twin.sensors.tof_kernels.edges.
     """
-    d = depth_m
-    valid = d > 0
-    step = np.zeros_like(d)
-    other = np.zeros_like(d)
-    for axis in (1, 0):
-        a = (slice(None), slice(1, None)) if axis == 1 else (slice(1, None), slice(None))
-        b = (slice(None), slice(None, -1)) if axis == 1 else (slice(None, -1), slice(None))
-        jump = np.abs(d[a] - d[b])
-        jump *= valid[a] & valid[b]
-        for here, there in ((b, a), (a, b)):
-            better = jump > step[here]
-            np.copyto(step[here], jump, where=better)
-            np.copyto(other[here], d[there], where=better)
-    mask = step > jump_m
-    other *= mask
-    return mask, other
-
-
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    out = mask.copy()
-    for _ in range(radius):
-        grown = out.copy()
-        grown[1:] |= out[:-1]
-        grown[:-1] |= out[1:]
-        grown[:, 1:] |= out[:, :-1]
-        grown[:, :-1] |= out[:, 1:]
-        out = grown
-    return out
+    return tof_kernels.edges(np.ascontiguousarray(depth_m, np.float32), np.float32(jump_m))
 
 
 def overlap_mask(depth_m: np.ndarray, rays: np.ndarray, world_from_cam: np.ndarray,
@@ -253,28 +199,14 @@ def overlap_mask(depth_m: np.ndarray, rays: np.ndarray, world_from_cam: np.ndarr
                               world_from_cam, K, others, stride_px=1)
         full = np.repeat(np.repeat(coarse, stride_px, axis=0), stride_px, axis=1)
         return full[: depth_m.shape[0], : depth_m.shape[1]] & (depth_m > 0)
-    h, w = depth_m.shape
-    lit = np.zeros((h, w), dtype=bool)
-    v, u = np.nonzero(depth_m)
-    if not others or len(v) == 0:
-        return lit
-    z = depth_m[v, u]
-    p_cam = rays[v, u] * z[:, None]
-    hit = np.zeros(len(v), dtype=bool)
+    lit = np.zeros(depth_m.shape, dtype=bool)
+    depth = np.ascontiguousarray(depth_m, np.float32)
+    ray = np.ascontiguousarray(rays, np.float32)
     for other in others:
-        # other_from_this = other_from_world @ world_from_this
+        # other_from_this = other_from_world @ world_from_this; each point to the other's nearest pixel
         M = (np.linalg.inv(other.world_from_cam) @ world_from_cam).astype(np.float32)
-        q = transform_points(M, p_cam)
-        zq = q[:, 2]
-        front = zq > 1e-3
-        inv = np.where(front, 1.0 / np.where(front, zq, 1.0), 0.0).astype(np.float32)
-        uq = np.floor(K[0, 0] * q[:, 0] * inv + K[0, 2] + 0.5).astype(np.int64)  # nearest pixel
-        vq = np.floor(K[1, 1] * q[:, 1] * inv + K[1, 2] + 0.5).astype(np.int64)
-        ho, wo = other.depth_m.shape
-        inside = front & (uq >= 0) & (uq < wo) & (vq >= 0) & (vq < ho)
-        d_other = other.depth_m[np.where(inside, vq, 0), np.where(inside, uq, 0)]
-        hit |= inside & (d_other > 0) & (np.abs(d_other - zq) < INTERFERENCE_TOLERANCE_M)
-    lit[v, u] = hit
+        tof_kernels.lit_by(depth, ray, M, np.asarray(K, np.float64), np.ascontiguousarray(other.depth_m, np.float32),
+                           np.float32(INTERFERENCE_TOLERANCE_M), lit)
     return lit
 
 
@@ -346,26 +278,11 @@ def multipath_bias_m(depth_m: np.ndarray, label: np.ndarray, rays: np.ndarray, f
     ray_len = np.linalg.norm(P, axis=1)
     cos_theta = np.clip(-np.einsum("ij,ij->i", N, P) / ray_len, np.cos(np.radians(MAX_INCIDENCE_DEG)), 1.0)
     solid_angle = (s * s / (fx_px * fy_px)) * (P[:, 2] / ray_len) ** 3
-    d = P[None, :, :] - P[:, None, :]          # [p, q]: the vector p -> q
-    dist2 = np.einsum("pqk,pqk->pq", d, d)
-    dist = np.sqrt(dist2)
-    near = dist < (ray_len * s / fx_px)[:, None]
-    dist = np.where(near, 1.0, dist)
-    dist2 = dist * dist
-    cos_p = np.einsum("pk,pqk->pq", N, d) / dist           # at p, toward q
-    cos_q = -np.einsum("qk,pqk->pq", N, d) / dist          # at q, toward p
-    pair = (cos_p > 0) & (cos_q > 0) & ~near               # only facing pairs exchange light
-    ip, iq = np.nonzero(pair)
-    eps = (R * solid_angle)[iq] * cos_p[ip, iq] * cos_q[ip, iq] / dist2[ip, iq]
-    eps *= (ray_len ** 2 / (np.pi * cos_theta))[ip]
-    delta = ray_len[iq] + dist[ip, iq] - ray_len[ip]
     weights = np.array(MODULATION_HZ) ** 2
-    range_bias = np.zeros(len(P))
-    for f, wgt in zip(MODULATION_HZ, weights / weights.sum()):
-        k = 2 * np.pi * f / SPEED_OF_LIGHT_M_S
-        re = 1.0 + np.bincount(ip, eps * np.cos(k * delta), minlength=len(P))
-        im = np.bincount(ip, eps * np.sin(k * delta), minlength=len(P))
-        range_bias += wgt * np.arctan2(im, re) / (2 * k)
+    # only facing pairs exchange light (compiled: one pass over the pairs of patches)
+    range_bias = tof_kernels.multipath_range_bias(
+        np.ascontiguousarray(P), np.ascontiguousarray(N), R * solid_angle, ray_len, cos_theta, float(s), float(fx_px),
+        2 * np.pi * np.array(MODULATION_HZ) / SPEED_OF_LIGHT_M_S, weights / weights.sum())
     coarse = np.zeros((len(vs), len(us)))
     coarse[ok] = range_bias * P[:, 2] / ray_len
     return _upsample(coarse, ok, s, h, w) * (depth_m > 0)
@@ -440,7 +357,7 @@ def corrupt_depth(depth_m: np.ndarray, cos_incidence: np.ndarray, label: np.ndar
     has_edges = bool(edge_mask.any())
 
     if cfg.lateral and has_edges:
-        vv, uu = np.nonzero(_dilate(edge_mask, LATERAL_BAND_PX) & (clean > 0))
+        vv, uu = tof_kernels.band_pixels(edge_mask, clean, LATERAL_BAND_PX)   # np.nonzero(dilated & valid)
         shift = np.rint(rng.normal(0.0, LATERAL_PX, (2, len(vv)))).astype(np.int64)
         sv, su = np.clip(vv + shift[0], 0, h - 1), np.clip(uu + shift[1], 0, w - 1)
         out[vv, uu] = clean[sv, su]
@@ -454,14 +371,13 @@ def corrupt_depth(depth_m: np.ndarray, cos_incidence: np.ndarray, label: np.ndar
         out += (bias if resampling is None else _resample(bias, resampling, rows, cols)) * valid
 
     if cfg.axial or (cfg.interference and others):
-        theta = np.arccos(cos_t)
-        variance = np.full((h, w), 1.0 if cfg.axial else 0.0, np.float32)
-        if cfg.interference and others:
-            lit = overlap_mask(clean, ray_c, world_from_cam, K, others)
-            variance += np.float32(INTERFERENCE_GAIN ** 2) * lit
-        sigma = axial_sigma_m(out, theta) * np.sqrt(variance)
-        out += rng.standard_normal((h, w), dtype=np.float32) * sigma
-        out *= valid
+        interference = bool(cfg.interference and others)
+        lit = overlap_mask(clean, ray_c, world_from_cam, K, others) if interference else np.zeros((h, w), bool)
+        normal = rng.standard_normal((h, w), dtype=np.float32)
+        # out += normal x axial_sigma_m(out, arccos cos_t) x sqrt(axial + g^2 lit); out *= valid
+        tof_kernels.axial_noise(out, np.ascontiguousarray(cos_t), lit, np.float32(1.0 if cfg.axial else 0.0),
+                                np.float32(INTERFERENCE_GAIN ** 2), np.array(AXIAL_MM, np.float32),
+                                np.float32(np.deg2rad(AXIAL_THETA_CAP_DEG)), normal, valid)
 
     if cfg.flying_pixels and has_edges:
         vv, uu = np.nonzero(edge_mask)
@@ -470,13 +386,9 @@ def corrupt_depth(depth_m: np.ndarray, cos_incidence: np.ndarray, label: np.ndar
         vv, uu, frac = vv[mixed], uu[mixed], draw[1][mixed].astype(np.float32)
         out[vv, uu] = frac * out[vv, uu] + (1 - frac) * other_depth[vv, uu]
 
-    if cfg.invalid:
-        lo, hi = RANGE_M
-        keep = (out >= lo) & (out <= hi) & (cos_t >= np.float32(np.cos(np.deg2rad(MAX_INCIDENCE_DEG))))
-        out *= keep
-
-    if cfg.quantize:
-        out = np.rint(out * np.float32(1000.0)) / np.float32(1000.0)
+    lo, hi = RANGE_M  # invalid: 0 out of range and at grazing incidence; quantize: whole millimetres
+    tof_kernels.invalid_and_quantize(out, np.ascontiguousarray(cos_t), np.float32(lo), np.float32(hi),
+                                     np.float32(np.cos(np.deg2rad(MAX_INCIDENCE_DEG))), cfg.invalid, cfg.quantize)
     out_full[rows, cols] = out
     return out_full, resampling
 
@@ -492,10 +404,8 @@ def corrupt_color(color: np.ndarray, rng: np.random.Generator, cfg: ToFNoiseConf
         return color
     out = color.copy()
     rows, cols = box if box is not None else (slice(None), slice(None))
-    values = out[rows, cols].astype(np.float32)
-    noise = rng.standard_normal(values.shape[:2], dtype=np.float32)
-    noise *= np.float32(COLOR_NOISE_DN)
-    noise += np.float32(0.5)
-    values += noise[..., None]
-    out[rows, cols] = np.clip(values, 0, 255).astype(np.uint8)  # floor(x + 0.5): rounded
+    crop = np.ascontiguousarray(out[rows, cols])
+    noise = rng.standard_normal(crop.shape[:2], dtype=np.float32)
+    tof_kernels.add_color_noise(crop, noise, np.float32(COLOR_NOISE_DN))  # floor(x + 0.5): rounded, clipped
+    out[rows, cols] = crop
     return out
