@@ -151,6 +151,64 @@ def test_mls_pulls_noisy_sphere_samples_onto_the_sphere_with_outward_normals():
     assert np.percentile(cos[inner], 5) > 0.98           # and within 11 deg of the true normal
 
 
+def _mls_numpy(points, idx, dist, radius_m, max_slope):
+    """The vectorized numpy formulation the compiled fit replaced (the reference)."""
+    nb = points[idx]
+    w = np.exp(-(dist / radius_m) ** 2)
+    w /= w.sum(axis=1, keepdims=True)
+    center = np.einsum("nk,nkd->nd", w, nb)
+    d = nb - center[:, None]
+    _, vecs = np.linalg.eigh(np.einsum("nk,nki,nkj->nij", w, d, d))
+    frame = vecs[:, :, [1, 2, 0]]
+    u, v, h = (np.einsum("nkd,nd->nk", d, frame[:, :, a]) for a in range(3))
+    powers_u, powers_v = [w], [np.ones_like(v)]
+    for _ in range(4):
+        powers_u.append(powers_u[-1] * u)
+        powers_v.append(powers_v[-1] * v)
+    moment = {(a, b): np.einsum("nk,nk->n", powers_u[a], powers_v[b]) for a in range(5) for b in range(5 - a)}
+    basis = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
+    AtA = np.stack([np.stack([moment[(a + c, b + e)] for c, e in basis], -1) for a, b in basis], -2)
+    Atb = np.stack([np.einsum("nk,nk,nk->n", powers_u[a], powers_v[b], h) for a, b in basis], -1)
+    coef = np.linalg.solve(AtA + 1e-12 * np.eye(6), Atb[..., None])[..., 0]
+    q = np.einsum("nd,nde->ne", points - center, frame)
+    qu, qv = q[:, 0], q[:, 1]
+    height = coef[:, 0] + coef[:, 1] * qu + coef[:, 2] * qv + coef[:, 3] * qu ** 2 + coef[:, 4] * qu * qv + coef[:, 5] * qv ** 2
+    du = coef[:, 1] + 2 * coef[:, 3] * qu + coef[:, 4] * qv
+    dv = coef[:, 2] + coef[:, 4] * qu + 2 * coef[:, 5] * qv
+    wild = (np.hypot(du, dv) > max_slope) | (np.abs(height) > radius_m)
+    height[wild], du[wild], dv[wild] = 0.0, 0.0, 0.0
+    moved = center + frame[:, :, 0] * qu[:, None] + frame[:, :, 1] * qv[:, None] + frame[:, :, 2] * height[:, None]
+    normal = frame[:, :, 2] - frame[:, :, 0] * du[:, None] - frame[:, :, 1] * dv[:, None]
+    return moved, normal / np.linalg.norm(normal, axis=1, keepdims=True)
+
+
+def test_compiled_mls_fit_matches_the_numpy_formulation():
+    from scipy.spatial import cKDTree
+
+    from twin.surface.mls_kernel import mls_fit
+
+    rng = np.random.default_rng(5)
+    # A noisy saddle with a rim (its edge points have the ill-conditioned, clamped fits) and a
+    # flat patch (degenerate in-plane eigenvalues: the fit must not depend on LAPACK's choice).
+    xy = rng.uniform(-0.1, 0.1, (4000, 2))
+    saddle = np.c_[xy, 8.0 * (xy[:, 0] ** 2 - xy[:, 1] ** 2)] + rng.normal(0, 0.0015, (4000, 3))
+    flat = np.c_[rng.uniform(0.2, 0.3, (1000, 2)), np.zeros(1000)]
+    t = rng.uniform(0.0, 0.1, 300)                       # a thin strip: nearly collinear neighbours
+    strip = np.c_[0.4 + t, 0.002 * rng.normal(size=300), 0.003 * rng.normal(size=300)]
+    points = np.r_[saddle, flat, strip]
+    dist, idx = cKDTree(points).query(points, k=40)
+    slope = np.tan(np.deg2rad(30.0))
+    moved, normal = mls_fit(points, idx, dist, 0.015, slope)
+    unclamped, _ = mls_fit(points, idx, dist, 0.015, np.inf)
+    assert np.any(np.linalg.norm(moved - unclamped, axis=1) > 1e-6)  # the strip has fits the clamp keeps flat
+    want_moved, want_normal = _mls_numpy(points, idx, dist, 0.015, slope)
+    # Same operations summed in another order: float64 rounding of sums over 40 neighbours of
+    # ~1e-2 m coordinates, amplified by the 6x6 solve, stays far below a nanometre.
+    np.testing.assert_allclose(moved, want_moved, rtol=0, atol=1e-9)
+    # Normals up to sign (unoriented here; mls_smooth turns them to the camera).
+    np.testing.assert_allclose(np.abs(np.einsum("nd,nd->n", normal, want_normal)), 1.0, rtol=0, atol=1e-9)
+
+
 def _looking_down(height_m: float, x_m: float) -> np.ndarray:
     """world_from_cam of a unit at (x, 0, height) looking straight down (z_cam = -z_world)."""
     pose = np.eye(4)

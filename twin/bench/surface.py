@@ -14,7 +14,9 @@ Returned keys: ms_per_frame_faithful, ms_per_frame_fast, ms_per_stage (each stag
 paths), voxel_iou_fast_vs_faithful (mean, min), s_lle_fit_1800 (named after lle_frames),
 icp_ms and icp_per_frame_vs_once_max_deg / _mm (stage 3 run on each checked set: how far
 its correction of unit 1 is from the first set's, the one reused), frames,
-reference_ms / reference_ms_after. Goals (issue 5, this 2-core machine): faithful
+reference_ms / reference_ms_after, and the faithful path with stage 8's Poisson one octree
+level coarser (ms_per_frame_faithful_poisson_depth_minus_1, its voxels' IoU against the default
+depth's: voxel_iou_poisson_depth_minus_1_vs_default, _min). Goals (issue 5, this 2-core machine): faithful
 < 1000 ms, fast < 33 ms per frame, LLE fit for 1800 frames < 5 s.
 """
 
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +106,18 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         icp_rot_deg.append(rotation_error_deg(own[1, :3, :3], correction[1, :3, :3]))
         icp_shift_mm.append(float(np.linalg.norm(own[1, :3, 3] - correction[1, :3, 3]) * 1e3))
 
+    # Stage 8 one octree level coarser on the checked sets: its time and its voxels against the
+    # default depth's (the faithful path's cost is mostly Poisson's solve, which depends on the
+    # depth, not on the point count).
+    coarser = replace(params, watertight=replace(params.watertight, poisson_depth=params.watertight.poisson_depth - 1))
+    coarse_ms, coarse_iou = [], []
+    for k in sorted(checked):
+        started = time.perf_counter()
+        coarse, _ = faithful_grid(sets[k], scene, coarser, correction, None, z_plane)
+        coarse_ms.append((time.perf_counter() - started) * 1e3)
+        default, _ = faithful_grid(sets[k], scene, params, correction, None, z_plane)
+        coarse_iou.append(voxel_iou(coarse, default))
+
     ms = {name: float(np.mean(v)) for name, v in sorted(timing.items())}
     return {
         "scenario": relative_path(scenario.source) if scenario.source else "defaults", "frames": frames,
@@ -113,6 +128,10 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         "lle_n_neighbors": lle_params.n_neighbors,
         "icp_ms": float(np.mean(icp_ms)), "icp_per_frame_vs_once_max_deg": float(np.max(icp_rot_deg)),
         "icp_per_frame_vs_once_max_mm": float(np.max(icp_shift_mm)),
+        "poisson_depth": params.watertight.poisson_depth,
+        "ms_per_frame_faithful_poisson_depth_minus_1": float(np.mean(coarse_ms)),
+        "voxel_iou_poisson_depth_minus_1_vs_default": float(np.mean(coarse_iou)),
+        "voxel_iou_poisson_depth_minus_1_vs_default_min": float(np.min(coarse_iou)),
         "reference_ms": reference, "reference_ms_after": reference_sort_once_ms(),
         "goals": {"ms_per_frame_faithful": 1000.0, "ms_per_frame_fast": 33.0, f"s_lle_fit_{lle_frames}": 5.0},
     }

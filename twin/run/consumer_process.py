@@ -28,8 +28,10 @@ from collections.abc import Callable
 
 from twin.stages import CLOCK, stage
 
-QUEUE_FRAMES = 16
-"""Frames the parent may have in flight before `push` waits (16 Kinect frames: ~24 MB)."""
+QUEUE_FRAMES = 96
+"""Frames the parent may have in flight before `push` waits (96 Kinect frames: ~145 MB): enough
+for the ~2 s a faithful surface check holds the child (with 16 the simulation waited 9 s of a
+57 s default run)."""
 
 POLL_S = 1.0
 """How often a waiting parent checks that the child is still alive, s."""

@@ -23,6 +23,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from twin.camera import Intrinsics, depth_to_points
+from twin.surface.mls_kernel import mls_fit
 from twin.surface.voxel import SurfaceInputError
 
 
@@ -345,44 +346,17 @@ def mls_smooth(cloud: Cloud, scene: CloudScene, params: MLSParams = MLSParams())
     plane (weighted PCA of its K neighbours), then a weighted quadratic height
     w(u, v) = a + b u + c v + d u^2 + e uv + f v^2 over it; the point moves onto the quadratic
     and its normal is the quadratic's, turned to face the unit that saw it. Open3D has no MLS;
-    this is the KD-tree local quadratic fit, vectorized over all points."""
+    this is scipy's KD-tree neighbours and a compiled local quadratic fit per point
+    (twin.surface.mls_kernel)."""
     p = cloud.points_m
     k = min(params.neighbors, len(p))
     if k < 6:
         raise SurfaceInputError(f"MLS needs at least 6 points for its quadratic fits, got {len(p)}")
     dist, idx = cKDTree(p).query(p, k=k, workers=-1)
-    nb = p[idx]                                                    # (N, k, 3)
-    w = np.exp(-(dist / params.radius_m) ** 2)                     # (N, k)
-    w /= w.sum(axis=1, keepdims=True)
-    center = np.einsum("nk,nkd->nd", w, nb)
-    d = nb - center[:, None]
-    cov = np.einsum("nk,nki,nkj->nij", w, d, d)
-    _, vecs = np.linalg.eigh(cov)                                  # ascending: vecs[..., 0] is the normal
-    frame = vecs[:, :, [1, 2, 0]]                                  # columns e1, e2, n
-    u, v, h = (np.einsum("nkd,nd->nk", d, frame[:, :, a]) for a in range(3))   # local coordinates
-    # Normal equations of the weighted fit from the weighted moments m[a, b] = sum w u^a v^b
-    # (a + b <= 4): 15 sums instead of a (N, k, 6, 6) product.
-    powers_u, powers_v = [w], [np.ones_like(v)]                    # w u^a and v^b
-    for _ in range(4):
-        powers_u.append(powers_u[-1] * u)
-        powers_v.append(powers_v[-1] * v)
-    moment = {(a, b): np.einsum("nk,nk->n", powers_u[a], powers_v[b]) for a in range(5) for b in range(5 - a)}
-    basis = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]       # 1, u, v, u^2, uv, v^2
-    AtA = np.stack([np.stack([moment[(a + c, b + e)] for c, e in basis], -1) for a, b in basis], -2)
-    Atb = np.stack([np.einsum("nk,nk,nk->n", powers_u[a], powers_v[b], h) for a, b in basis], -1)
-    coef = np.linalg.solve(AtA + 1e-12 * np.eye(6), Atb[..., None])[..., 0]   # (N, 6)
-    q = np.einsum("nd,nde->ne", p - center, frame)                 # the point itself, local
-    qu, qv = q[:, 0], q[:, 1]
-    height = coef[:, 0] + coef[:, 1] * qu + coef[:, 2] * qv + coef[:, 3] * qu ** 2 + coef[:, 4] * qu * qv + coef[:, 5] * qv ** 2
-    du = coef[:, 1] + 2 * coef[:, 3] * qu + coef[:, 4] * qv
-    dv = coef[:, 2] + coef[:, 4] * qu + 2 * coef[:, 5] * qv
     # An ill-conditioned fit (neighbours nearly on a line, at a rim) tilts the quadratic wildly:
     # where its slope exceeds 30 deg from the local plane, the plane's projection is kept.
-    wild = (np.hypot(du, dv) > np.tan(np.deg2rad(30.0))) | (np.abs(height) > params.radius_m)
-    height[wild], du[wild], dv[wild] = 0.0, 0.0, 0.0
-    moved = center + frame[:, :, 0] * qu[:, None] + frame[:, :, 1] * qv[:, None] + frame[:, :, 2] * height[:, None]
-    normal = frame[:, :, 2] - frame[:, :, 0] * du[:, None] - frame[:, :, 1] * dv[:, None]
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    moved, normal = mls_fit(np.ascontiguousarray(p, np.float64), idx, dist, params.radius_m,
+                            np.tan(np.deg2rad(30.0)))
     to_camera = scene.world_from_cam[cloud.camera, :3, 3] - moved
     normal *= np.where(np.einsum("nd,nd->n", normal, to_camera) < 0, -1.0, 1.0)[:, None]
     return Cloud(moved, cloud.colors, cloud.camera, normal)
