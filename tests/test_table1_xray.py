@@ -103,3 +103,45 @@ def test_a_run_folder_is_reused_only_for_the_same_scenario_and_clean_revision(tm
     first, again, other_code, dirty, dirty_again = (table1.run_sequence(seq, 2, tmp_path)["reused"] for _ in range(5))
     assert (first, again, other_code) == (False, True, False)  # a code change re-runs
     assert (dirty, dirty_again) == (False, False)  # a dirty tree's runs are never reused
+
+
+def _load_full():
+    spec = importlib.util.spec_from_file_location("table1_full", ROOT / "experiments" / "table1_full.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_full_table_pools_a_patient_as_its_part_table_does():
+    # experiments/table1_full.py pools each row's (frames_scored, mean, std) exactly; a part-table
+    # computed the same cells from the frames themselves (table1.md): the two must agree to the
+    # 2 decimals printed, patient by patient and method by method.
+    full = _load_full()
+    part = ROOT / "experiments" / "results" / "table1_p06_p08_irregular"
+    with (part / "table1.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    lines = (part / "table1.md").read_text().splitlines()
+    header = next(line for line in lines if line.startswith("| patient |")).split(" | ")
+    methods = [m.strip() for m in header[3:-1]]
+    checked = 0
+    for line in lines:
+        cells = [c.strip() for c in line.strip("|").split(" | ")]
+        if not cells[0].startswith("p0"):
+            continue
+        for method, want in zip(methods, cells[3:-1]):
+            got = full.cell(full.pooled([r for r in rows if r["patient"] == cells[0] and r["method"] == method]))
+            assert got == want, (cells[0], method)
+            checked += 1
+    assert checked == 3 * len(methods)
+
+
+def test_the_committed_parts_make_the_whole_table_once():
+    # Every (patient, pattern) of the paper's table from exactly one committed part, at 900 pairs.
+    full = _load_full()
+    rows, sources = full.read_parts()
+    sequences = {r["sequence"] for r in rows}
+    assert len(sequences) == len(table1.PATIENTS) * len(table1.PATTERNS) == 30
+    assert {r["frames"] for r in rows} == {"900"}
+    assert all("dirty" not in s["revision"] for s in sources)  # each part quotable: a clean revision
+    with pytest.raises(ValueError, match="in both"):
+        full.read_parts(full.PARTS + (full.PARTS[0],))
