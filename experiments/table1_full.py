@@ -12,8 +12,8 @@ the paper's figures under each patient (table1_xray.PAPER_TABLE1_PX), and its th
 from these per-patient means, as table1_xray.findings states them. Medians and p95 are not
 pooled (a row keeps only its own); the part-tables have them per sequence.
 
-A method that ran on only some sequences (OF: the regular pattern only) is pooled over those,
-and the table says so.
+A method that ran on only some sequences (OF and Pl1: the regular pattern only) is pooled over
+those, the table says so, and it enters only the findings on the patterns where every patient has it.
 
 Run: `python experiments/table1_full.py [--out DIR]` (seconds; reads only committed files).
 """
@@ -133,8 +133,11 @@ def robustness(rows: list[dict]) -> list[str]:
 def markdown(rows: list[dict], sources: list[dict]) -> str:
     present = {r["method"] for r in rows}
     methods = [m for m in METHOD_ORDER if m in present]
-    partial = {m: sorted({r["pattern"] for r in rows if r["method"] == m}) for m in methods}
-    partial = {m: v for m, v in partial.items() if len(v) < len(PATTERNS)}
+    ran = {m: {(r["patient"], r["pattern"]) for r in rows if r["method"] == m} for m in methods}
+    everywhere = {(p.name, pattern) for p in PATIENTS for pattern in PATTERNS}
+    partial = {m: [f"{pattern} ({'all patients' if len(who) == len(PATIENTS) else ', '.join(who)})"
+                   for pattern in PATTERNS if (who := [p.name for p in PATIENTS if (p.name, pattern) in v])]
+               for m, v in ran.items() if v != everywhere}
     sizes = {r["patient"]: int(r["size_px"]) for r in rows}
     table = {p.name: {m: pooled([r for r in rows if r["patient"] == p.name and r["method"] == m]) for m in methods}
              for p in PATIENTS}
@@ -152,8 +155,8 @@ def markdown(rows: list[dict], sources: list[dict]) -> str:
     ] + [f"| `experiments/results/{s['folder']}` | {s['revision']} | {s['sequences']} | {s['wall_s']:.0f} | `{s['command']}` |"
          for s in sources]
     if partial:
-        lines += ["", "Ran on some patterns only (pooled over those): "
-                  + "; ".join(f"{m}: {', '.join(v)}" for m, v in partial.items()) + "."]
+        lines += ["", "Ran on some sequences only (pooled over those; in no finding that needs them): "
+                  + "; ".join(f"{m}: {'; '.join(v)}" for m, v in partial.items()) + "."]
     lines += ["", "| patient | size | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
     for p in PATIENTS:
         lines.append(f"| {p.name} | {p.size_px} | " + " | ".join(cell(table[p.name][m]) for m in methods) + " |")
@@ -166,8 +169,9 @@ def markdown(rows: list[dict], sources: list[dict]) -> str:
     if partial:
         regular = {p.name: {m: pooled([r for r in rows if r["patient"] == p.name and r["method"] == m
                                        and r["pattern"] == "regular"]) for m in methods} for p in PATIENTS}
-        lines += ["", "On the regular pattern alone, with every baseline that ran there:", ""]
-        lines += findings(regular, methods, sizes)
+        on_regular = [m for m in methods if all((p.name, "regular") in ran[m] for p in PATIENTS)]
+        lines += ["", "On the regular pattern alone, with every baseline that ran on all ten patients there:", ""]
+        lines += findings(regular, on_regular, sizes)
     return "\n".join(lines) + "\n"
 
 
