@@ -12,9 +12,10 @@ from twin.config import load_scenario
 from twin.run import run_scenario
 from conftest import ROOT
 
-TIMING = re.compile(r"(^|_)(ms|s)(_|$)|wall|realtime|argv|machine|timing")
+TIMING = re.compile(r"(^|_)(ms|s)(_|$)|wall|realtime|argv|machine|timing|^parallel$")
 """metrics.json keys that hold wall-clock figures (ms_per_frame, s_lle_fit, wall_s, ...) or the
-process's own description: the only keys allowed to differ between the two runs."""
+process's own description (how it ran: `run.parallel`): the only keys allowed to differ between
+the two runs."""
 
 
 def _without_timings(value):
@@ -62,6 +63,7 @@ def test_metrics_are_identical_timings_aside(runs):
     assert (runs[True] / "status").read_text() == (runs[False] / "status").read_text() == "ok\n"
     assert on["surface"]["voxel_iou_checks"] >= 1  # the faithful path ran on the lane too
     assert _without_timings(on) == _without_timings(off)
+    assert on["run"]["parallel"] is True and off["run"]["parallel"] is False  # and each says how it ran
 
 
 def test_a_run_off_a_terminal_prints_a_progress_line_every_period(monkeypatch, capsys):

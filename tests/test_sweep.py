@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import multiprocessing
 import shutil
 import signal
 import socket
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -461,3 +463,19 @@ def test_ci_sweep_keeps_its_bounds(tmp_path):
     assert "sweep ci: 24 points, 24 ok, 0 failed" in result.output and "bounds: PASS" in result.output
     assert "expected failures at 8 points" in result.output  # contrast 0.05: the known-breaking region
     assert runner.invoke(app, ["report", str(out)]).exit_code == 0
+
+
+@pytest.mark.parametrize("threads, parallel", [(1, False), (None, True)])
+def test_a_one_thread_worker_runs_its_point_on_one_thread(tmp_path, threads, parallel):
+    # A worker given one core runs its point serially (its lanes and front-end process would
+    # only take turns on that core); without a limit the scenario's own `parallel` holds.
+    from twin.config import parse_scenario
+    from twin.sweep import run_point
+
+    scenario = parse_scenario({"scenario": {"duration_s": 0.2}, "phantom": {"resolution": "coarse"}})
+    assert scenario.scenario.parallel
+    # In a spawned worker, as the process executor runs it (run_point limits its process's pools).
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        outcome = pool.submit(run_point, scenario, str(tmp_path / "point"), threads).result()
+    assert outcome["status"] == "ok"
+    assert outcome["metrics"]["run"]["parallel"] is parallel

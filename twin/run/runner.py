@@ -307,7 +307,7 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
         **sensor_metrics,
         "run": {"duration_s": scenario.scenario.duration_s, "wall_s": wall_s,
                 "realtime_factor": scenario.scenario.duration_s / wall_s, "rerun": rerun,
-                "argv": sys.argv, "machine": machine()},
+                "parallel": sim.parallel, "argv": sys.argv, "machine": machine()},
     }
     if kept.gt_note is not None:
         metrics["run"]["gt"] = kept.gt_note

@@ -38,7 +38,9 @@ def run_point(scenario: Scenario, point_dir: str, threads: int | None = None) ->
     """Run one point into its folder (in whatever process the executor chose) and return its
     outcome: status ("ok" / "failed"), error (the status file's line), metrics (metrics.json,
     also for a pipeline that failed after the simulation), wall_s. Never raises for a failed
-    run: the sweep goes on."""
+    run: the sweep goes on. A worker with one thread runs its point on one thread
+    (`parallel=False`, the same results bit for bit): its sensor lanes and front-end process
+    would only take turns on the worker's core, and the process's start costs its imports."""
     _worker_setup(threads)
     from twin.run import run_scenario
 
@@ -46,7 +48,7 @@ def run_point(scenario: Scenario, point_dir: str, threads: int | None = None) ->
     started = time.perf_counter()
     raised = None
     try:
-        run_scenario(scenario, folder, rerun="none")
+        run_scenario(scenario, folder, rerun="none", parallel=False if threads == 1 else None)
     except Exception as error:  # recorded from the status file; the sweep goes on
         raised = str(error).splitlines()[0] if str(error) else type(error).__name__
     wall_s = time.perf_counter() - started

@@ -61,9 +61,10 @@ def make_row(point: Point, outcome: Outcome) -> dict[str, Any]:
 
 
 def is_timing_column(name: str) -> bool:
-    """Columns that differ from run to run (wall clock, machine, argv, Ray node); the rest is deterministic."""
-    return (name in ("wall_s", "node") or name.endswith(".wall_s") or "realtime_factor" in name or ".ms_" in name
-            or name.startswith("metrics.run.argv") or name.startswith("metrics.run.machine"))
+    """Columns that differ from run to run (wall clock, machine, argv, Ray node, whether the point
+    ran on one thread: `metrics.run.parallel`, the executor's choice); the rest is deterministic."""
+    return (name in ("wall_s", "node", "metrics.run.parallel") or name.endswith(".wall_s") or "realtime_factor" in name
+            or ".ms_" in name or name.startswith("metrics.run.argv") or name.startswith("metrics.run.machine"))
 
 
 class ResultStore:
