@@ -39,6 +39,7 @@ PARTS = (
     ("table1_irregular", ("irregular_a", "irregular_b"), ("p01", "p02", "p03", "p04", "p05")),
     ("table1_p06_p08_irregular", ("irregular_a", "irregular_b"), ("p06", "p07", "p08")),
     ("table1_p09_p10", ("irregular_a", "irregular_b"), ("p09", "p10")),
+    ("table1_pl1_p01_p04", ("regular",), ("p01", "p02", "p03", "p04")),   # Pl1 alone, at 900 pairs
 )
 OUT = RESULTS / "table1_full"
 METHOD_ORDER = ("2dr", "3dr", "2dr-layered", "3dr-layered", "of", "pl1", "phog", "template")
@@ -172,6 +173,13 @@ def markdown(rows: list[dict], sources: list[dict]) -> str:
         on_regular = [m for m in methods if all((p.name, "regular") in ran[m] for p in PATIENTS)]
         lines += ["", "On the regular pattern alone, with every baseline that ran on all ten patients there:", ""]
         lines += findings(regular, on_regular, sizes)
+        for m in (m for m in BASELINES if m in methods and m not in on_regular):
+            who = [p.name for p in PATIENTS if (p.name, "regular") in ran[m]]
+            wins = sum(min(regular[p]["2dr"]["mean"], regular[p]["3dr"]["mean"]) < regular[p][m]["mean"] for p in who)
+            avg = {k: sum(regular[p][k]["mean"] for p in who) / len(who) for k in ("2dr", "3dr", m)}
+            lines.append(f"- {m} ran on {', '.join(who)} only: the better of 2dr and 3dr beats it on {wins} of {len(who)} "
+                         "(averages " + ", ".join(f"{k} {v:.2f}" for k, v in avg.items()) + " px; paper on these: "
+                         + ", ".join(f"{k} {sum(PAPER_TABLE1_PX[p][k][0] for p in who) / len(who):.2f}" for k in avg) + " px).")
     return "\n".join(lines) + "\n"
 
 
