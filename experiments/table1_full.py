@@ -41,6 +41,7 @@ PARTS = (
     ("table1_p09_p10", ("irregular_a", "irregular_b"), ("p09", "p10")),
     ("table1_pl1_p01_p04", ("regular",), ("p01", "p02", "p03", "p04")),   # Pl1 alone, at 900 pairs
     ("table1_pl1_p05_p08", ("regular",), ("p05", "p06", "p07", "p08")),
+    ("table1_pl1_p09_p10", ("regular",), ("p09", "p10")),
 )
 OUT = RESULTS / "table1_full"
 METHOD_ORDER = ("2dr", "3dr", "2dr-layered", "3dr-layered", "of", "pl1", "phog", "template")
