@@ -70,7 +70,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     timing: dict[str, list[float]] = defaultdict(list)
     correction = icp_correction(sets[0], scene, params.cloud)
     z_plane = None
-    ious, grids = [], []
+    ious, grids, faithful_grids = [], [], {}
     checked = set(np.linspace(0, len(sets) - 1, frames).round().astype(int).tolist())
     for k, frame_set in enumerate(sets):
         if k in checked:
@@ -82,6 +82,7 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
         timing["fast_total"].append((time.perf_counter() - started) * 1e3)
         if k in checked:
             ious.append(voxel_iou(fast, faithful))
+            faithful_grids[k] = faithful
         grids.append(fast)
 
     _, vectors = occupancy_vectors(grids)
@@ -111,12 +112,11 @@ def bench_surface(scenario_path: Path | None = None, frames: int = 8, lle_frames
     # depth, not on the point count).
     coarser = replace(params, watertight=replace(params.watertight, poisson_depth=params.watertight.poisson_depth - 1))
     coarse_ms, coarse_iou = [], []
-    for k in sorted(checked):
+    for k in sorted(checked):  # PL (z_plane) is the first faithful set's, as for the default depth
         started = time.perf_counter()
         coarse, _ = faithful_grid(sets[k], scene, coarser, correction, None, z_plane)
         coarse_ms.append((time.perf_counter() - started) * 1e3)
-        default, _ = faithful_grid(sets[k], scene, params, correction, None, z_plane)
-        coarse_iou.append(voxel_iou(coarse, default))
+        coarse_iou.append(voxel_iou(coarse, faithful_grids[k]))
 
     ms = {name: float(np.mean(v)) for name, v in sorted(timing.items())}
     return {
