@@ -99,9 +99,12 @@ def cell(p: dict) -> str:
     return f"{p['mean']:.2f} ± {p['std']:.2f}{lost}"
 
 
-def findings(table: dict[str, dict[str, dict]], methods: list[str], sizes: dict[str, int]) -> list[str]:
+def findings(table: dict[str, dict[str, dict]], methods: list[str], sizes: dict[str, int],
+             px_mm: dict[str, float]) -> list[str]:
     """The paper's three findings from the per-patient pooled cells (table1_xray.findings' rules;
-    robustness by the failure rate alone: the p95 does not pool)."""
+    robustness by the failure rate alone: the p95 does not pool). The resolution finding is also
+    read in millimetres at the isocenter (px_mm: each patient's pixel there), since the twin's two
+    detector sizes image the same panel and the paper gives no pixel size."""
     lines = []
     paper = {m: sum(PAPER_TABLE1_PX[p][m][0] for p in PAPER_TABLE1_PX) / len(PAPER_TABLE1_PX) for m in ("2dr", "3dr") + BASELINES}
     baselines = [m for m in BASELINES if m in methods]
@@ -117,10 +120,14 @@ def findings(table: dict[str, dict[str, dict]], methods: list[str], sizes: dict[
     for family in (("2dr", "3dr"), ("2dr-layered", "3dr-layered")):
         by_size = {s: sum(table[p][m]["mean"] for p in patients if sizes[p] == s for m in family)
                    / (len(family) * sum(sizes[p] == s for p in patients)) for s in (256, 512)}
+        mm = {s: sum(table[p][m]["mean"] * px_mm[p] for p in patients if sizes[p] == s for m in family)
+              / (len(family) * sum(sizes[p] == s for p in patients)) for s in (256, 512)}
+        pixel = {s: next(px_mm[p] for p in patients if sizes[p] == s) for s in (256, 512)}
         yes = by_size[512] < by_size[256]
         lines.append(f"- {'/'.join(family)}: 512x512 gives the lower pixel error than 256x256: "
                      f"**{'reproduced' if yes else 'not reproduced'}** ({by_size[256]:.2f} px at 256, {by_size[512]:.2f} px "
-                     "at 512, mean of the two methods' per-patient averages; paper 1.63 and 0.69).")
+                     "at 512, mean of the two methods' per-patient averages; paper 1.63 and 0.69; in millimetres at the "
+                     f"isocenter {mm[256]:.2f} and {mm[512]:.2f} mm, pixels of {pixel[256]:.3f} and {pixel[512]:.3f} mm).")
     return lines
 
 
@@ -143,6 +150,7 @@ def markdown(rows: list[dict], sources: list[dict]) -> str:
                    for pattern in PATTERNS if (who := [p.name for p in PATIENTS if (p.name, pattern) in v])]
                for m, v in ran.items() if v != everywhere}
     sizes = {r["patient"]: int(r["size_px"]) for r in rows}
+    px_mm = {r["patient"]: float(r["px_at_isocenter_mm"]) for r in rows}
     table = {p.name: {m: pooled([r for r in rows if r["patient"] == p.name and r["method"] == m]) for m in methods}
              for p in PATIENTS}
     prov = provenance()
@@ -169,13 +177,13 @@ def markdown(rows: list[dict], sources: list[dict]) -> str:
                                                   for m in methods) + " |")
     complete = [m for m in methods if m not in partial]
     lines += ["", "## The paper's findings on the whole table", ""]
-    lines += findings(table, complete, sizes) + robustness(rows)
+    lines += findings(table, complete, sizes, px_mm) + robustness(rows)
     if partial:
         regular = {p.name: {m: pooled([r for r in rows if r["patient"] == p.name and r["method"] == m
                                        and r["pattern"] == "regular"]) for m in methods} for p in PATIENTS}
         on_regular = [m for m in methods if all((p.name, "regular") in ran[m] for p in PATIENTS)]
         lines += ["", "On the regular pattern alone, with every baseline that ran on all ten patients there:", ""]
-        lines += findings(regular, on_regular, sizes)
+        lines += findings(regular, on_regular, sizes, px_mm)
         for m in (m for m in BASELINES if m in methods and m not in on_regular):
             who = [p.name for p in PATIENTS if (p.name, "regular") in ran[m]]
             wins = sum(min(regular[p]["2dr"]["mean"], regular[p]["3dr"]["mean"]) < regular[p][m]["mean"] for p in who)

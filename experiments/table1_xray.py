@@ -392,7 +392,8 @@ def findings(results: list[dict]) -> list[str]:
     """The paper's three findings, each as measured on the twin and in the paper (PAPER_TABLE1_PX):
     (1) 2DR and 3DR beat OF, Pl1 and PHOG (average of the per-patient means, the paper's "average",
     and the number of patients where the better of 2DR/3DR beats the best baseline); (2) the 512x512
-    patients have the lower pixel error (the paper: 1.63 px at 256, 0.69 at 512, mean of 2DR and 3DR);
+    patients have the lower pixel error (the paper: 1.63 px at 256, 0.69 at 512, mean of 2DR and 3DR;
+    read also in millimetres at the isocenter: the twin's two sizes image the same panel);
     (3) 3DR is at least as robust as 2DR (failure rate and p95 over all frames; the paper gives no
     failure rate, only that both are "very robust")."""
     methods = results[0]["methods"]
@@ -414,16 +415,19 @@ def findings(results: list[dict]) -> list[str]:
     for family in (("2dr", "3dr"), ("2dr-layered", "3dr-layered")):
         if not set(family) <= set(methods):
             continue
-        by_size = {}
+        by_size, pixel = {}, {}
         for size in (256, 512):
             rs = [r for r in results if r["sequence"].patient.size_px == size]
             if rs:
                 by_size[size] = float(np.mean([np.nanmean(list(patient_means(rs, m).values())) for m in family]))
+                pixel[size] = next((r["rows"][0]["px_at_isocenter_mm"] for r in rs if r["rows"]), np.nan)
         if len(by_size) == 2:
             yes = by_size[512] < by_size[256]
             lines.append(f"- {'/'.join(family)}: 512x512 gives the lower pixel error than 256x256: "
                          f"**{'reproduced' if yes else 'not reproduced'}** ({by_size[256]:.2f} px at 256, "
-                         f"{by_size[512]:.2f} px at 512, mean of the two methods' per-patient averages; paper 1.63 and 0.69).")
+                         f"{by_size[512]:.2f} px at 512, mean of the two methods' per-patient averages; paper 1.63 and 0.69; "
+                         f"in millimetres at the isocenter {by_size[256] * pixel[256]:.2f} and {by_size[512] * pixel[512]:.2f} mm, "
+                         f"pixels of {pixel[256]:.3f} and {pixel[512]:.3f} mm).")
     for family in (("2dr", "3dr"), ("2dr-layered", "3dr-layered")):
         if not set(family) <= set(methods):
             continue

@@ -145,3 +145,22 @@ def test_the_committed_parts_make_the_whole_table_once():
     assert all("dirty" not in s["revision"] for s in sources)  # each part quotable: a clean revision
     with pytest.raises(ValueError, match="in both"):
         full.read_parts(full.PARTS + (full.PARTS[0],))
+
+
+def test_the_resolution_finding_is_read_in_millimetres_too():
+    # The twin's 256 and 512 detectors image the same panel, so the finding on pixels is also
+    # stated in millimetres at the isocenter: each size's mean in px times its pixel there. Rounded
+    # to 2 decimals (px) and 3 (pixel), the product may differ from the printed mm by < 0.01.
+    import re
+
+    full = _load_full()
+    rows, sources = full.read_parts()
+    md = full.markdown(rows, sources)
+    pattern = (r"\(([\d.]+) px at 256, ([\d.]+) px at 512, .*? in millimetres at the isocenter ([\d.]+) and ([\d.]+) mm, "
+               r"pixels of ([\d.]+) and ([\d.]+) mm\)")
+    found = [tuple(map(float, m)) for m in re.findall(pattern, md)]
+    assert len(found) == 4  # two families, the whole table and the regular pattern
+    for px256, px512, mm256, mm512, pixel256, pixel512 in found:
+        assert pixel256 == pytest.approx(2 * pixel512, abs=1e-3)
+        assert mm256 == pytest.approx(px256 * pixel256, abs=0.01)
+        assert mm512 == pytest.approx(px512 * pixel512, abs=0.01)
