@@ -18,7 +18,10 @@ twin bench kinect --out "$results/bench_kinect.json"
 twin bench tracking --out "$results/bench_tracking.json"
 twin bench surface --out "$results/bench_surface.json"
 "$py" experiments/bench_sweep.py --ray --out "$results/bench_sweep.json"
-"$py" experiments/table1_xray.py --frames 60 --workers 2 --out "$results/table1"
+"$py" experiments/table1_xray.py --frames 90 --rate-hz 15 --workers 2 --patterns regular --exposure-ms 0 --out "$results/table1_baselines"
+# The 900-pair Table 1 is not re-made here (about 5 h on two cores, two sequences at a time): each part-table
+# (experiments/table1_full.py PARTS) records its command in its provenance.json; re-run those,
+# then `"$py" experiments/table1_full.py`.
 "$py" experiments/surface_tables.py --seconds 60 --out "$results/surface"
 "$py" experiments/cohort_motion.py --out "$results/cohort"
 "$py" experiments/surface_tables.py --cohort scenes/cohort --seconds 60 --out "$results/surface_cohort"
