@@ -117,8 +117,9 @@ def bench_run(
     serial: Annotated[bool, typer.Option(help="Also run it on one thread (the lanes' gain, same run).")] = True,
     bare: Annotated[bool, typer.Option(help="Also time the bare phantom (twin bench sim's figure).")] = True,
 ) -> None:
-    """The scenario end to end as `twin run` runs it: wall time per stage, realtime factor, peak
-    memory, file sizes, and same-run references (numpy yardstick, bare mj_step)."""
+    """The scenario end to end as `twin run` runs it: wall time per stage, realtime factor, CPU
+    time (and the realtime factor it bounds), peak memory, file sizes, and same-run references
+    (numpy yardstick, bare mj_step)."""
     from twin.bench.report import report
     from twin.bench.run import bench_run as measure
 

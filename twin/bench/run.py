@@ -5,7 +5,11 @@ run folder written) in this process: its wall time, realtime factor, wall time p
 (twin.stages: the phantom's stepping, ground-truth logging, each Kinect's render and noise,
 the surface front end, the X-ray pair and its noise, each tracker, the surface estimate with
 LLE, Rerun logging, writing), peak memory (ru_maxrss of this process, taken right after the
-run), and the sizes of recording.rrd, gt.npz and estimates.npz.
+run), the CPU time it took (user + system, of this process and the child processes it waited
+for, os.times), and the sizes of recording.rrd, gt.npz and estimates.npz.
+
+The CPU time bounds what overlapping can give: on n cores a run cannot go faster than
+simulated_s * n / cpu_s times real time (`realtime_factor_cpu_bound`), however its work is split.
 
 Same-run references, because machines here differ by up to 4x (DESIGN.md, Performance): the
 numpy yardstick of `twin bench kinect` (twin.bench.report.reference_numpy_ms) timed before and
@@ -70,14 +74,17 @@ def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
     from twin.stages import CLOCK
 
     CLOCK.reset()
+    cpu_before = os.times()
     started = time.perf_counter()
     try:
         run_scenario(scenario, out_dir, rerun="save", parallel=parallel)
     except PipelineError:
         pass  # a pipeline that cannot run on this input: its status and metrics.json say so
     wall_s = time.perf_counter() - started
+    cpu_after = os.times()
+    cpu_s = sum(cpu_after[k] - cpu_before[k] for k in range(4))  # user, system; children's user, system
     metrics = json.loads((out_dir / "metrics.json").read_text())
-    return {"wall_s": wall_s, "stages": CLOCK.totals(), "metrics": metrics}
+    return {"wall_s": wall_s, "cpu_s": cpu_s, "stages": CLOCK.totals(), "metrics": metrics}
 
 
 def _stage_table(stages: dict, duration_s: float) -> dict:
@@ -117,6 +124,10 @@ def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = 
         "status": status,
         "wall_s": main["wall_s"],
         "realtime_factor": duration_s / main["wall_s"],
+        "cpu_s": main["cpu_s"],
+        "cpu_s_per_simulated_s": main["cpu_s"] / duration_s,
+        "cores": os.cpu_count(),
+        "realtime_factor_cpu_bound": duration_s * os.cpu_count() / main["cpu_s"],
         "imports_s": imports_s,
         "peak_rss_bytes": peak_rss,
         "peak_rss_gb": peak_rss / 1e9,
@@ -137,6 +148,7 @@ def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = 
         key = "serial" if sc.scenario.parallel else "parallel"
         out[f"{key}_wall_s"] = other["wall_s"]
         out[f"{key}_realtime_factor"] = duration_s / other["wall_s"]
+        out[f"{key}_cpu_s"] = other["cpu_s"]
         out["serial_over_parallel_wall"] = (other["wall_s"] / main["wall_s"]) if sc.scenario.parallel \
             else (main["wall_s"] / other["wall_s"])
         out[f"{key}_stages"] = _stage_table(other["stages"], duration_s)
