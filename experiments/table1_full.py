@@ -176,6 +176,9 @@ def markdown(rows: list[dict], sources: list[dict]) -> str:
         lines.append("| (paper) | | " + " | ".join(f"{paper[m][0]:.2f} ± {paper[m][1]:.2f}" if m in paper else ""
                                                   for m in methods) + " |")
     complete = [m for m in methods if m not in partial]
+    average = {m: sum(table[p.name][m]["mean"] for p in PATIENTS) / len(PATIENTS) for m in complete}
+    lines += ["", "Average of the per-patient means (px), the paper's \"average\": "
+              + ", ".join(f"{m} {v:.2f}" for m, v in average.items()) + "."]
     lines += ["", "## The paper's findings on the whole table", ""]
     lines += findings(table, complete, sizes, px_mm) + robustness(rows)
     if partial:

@@ -164,3 +164,23 @@ def test_the_resolution_finding_is_read_in_millimetres_too():
         assert pixel256 == pytest.approx(2 * pixel512, abs=1e-3)
         assert mm256 == pytest.approx(px256 * pixel256, abs=0.01)
         assert mm512 == pytest.approx(px512 * pixel512, abs=0.01)
+
+
+def test_the_full_tables_average_is_the_mean_of_its_patient_rows():
+    # The paper's "average" row is the mean of the ten per-patient means: recomputed here from the
+    # printed cells (each rounded to 0.005, so the mean of ten may differ from the printed by < 0.01).
+    import re
+
+    full = _load_full()
+    md = full.markdown(*full.read_parts())
+    lines = md.splitlines()
+    methods = [m.strip() for m in next(line for line in lines if line.startswith("| patient |")).split(" | ")[2:]]
+    methods[-1] = methods[-1].rstrip(" |")
+    cells = [[c.strip() for c in line.strip("|").split(" | ")][2:] for line in lines if re.match(r"\| p\d\d \|", line)]
+    assert len(cells) == 10
+    average = dict(re.findall(r"([a-z0-9-]+) (\d+\.\d+)", md.split('the paper\'s "average": ')[1].splitlines()[0]))
+    assert "template" in average and "2dr" in average
+    for method, printed in average.items():
+        k = methods.index(method)
+        mean = sum(float(row[k].split(" ± ")[0]) for row in cells) / len(cells)
+        assert float(printed) == pytest.approx(mean, abs=0.01), method
