@@ -44,6 +44,7 @@ PARTS = (
     ("table1_pl1_p09_p10", ("regular",), ("p09", "p10")),
     ("table1_of_irregular", ("irregular_a", "irregular_b"), tuple(p.name for p in PATIENTS)),   # OF alone
     ("table1_pl1_irregular_p01_p03", ("irregular_a", "irregular_b"), ("p01", "p02", "p03")),   # Pl1 alone
+    ("table1_pl1_irregular_p04_p06", ("irregular_a", "irregular_b"), ("p04", "p05", "p06")),
 )
 OUT = RESULTS / "table1_full"
 METHOD_ORDER = ("2dr", "3dr", "2dr-layered", "3dr-layered", "of", "pl1", "phog", "template")
