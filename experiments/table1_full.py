@@ -45,6 +45,8 @@ PARTS = (
     ("table1_of_irregular", ("irregular_a", "irregular_b"), tuple(p.name for p in PATIENTS)),   # OF alone
     ("table1_pl1_irregular_p01_p03", ("irregular_a", "irregular_b"), ("p01", "p02", "p03")),   # Pl1 alone
     ("table1_pl1_irregular_p04_p06", ("irregular_a", "irregular_b"), ("p04", "p05", "p06")),
+    ("table1_pl1_irregular_a_p07_p10", ("irregular_a",), ("p07", "p08", "p09", "p10")),
+    ("table1_pl1_irregular_b_p07_p10", ("irregular_b",), ("p07", "p08", "p09", "p10")),
 )
 OUT = RESULTS / "table1_full"
 METHOD_ORDER = ("2dr", "3dr", "2dr-layered", "3dr-layered", "of", "pl1", "phog", "template")
