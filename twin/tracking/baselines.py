@@ -99,7 +99,8 @@ class L1Params:
     n_particles: int = 300
     """3D particles (the X-ray paper does not give Pl1's count; the L1-APG demo of the l1
     tracker's authors draws 600 affine particles; with 300, one Lasso over all particles, a
-    frame took 0.24-1.04 s in the 900-pair Table 1, experiments/results/table1_pl1_*)."""
+    frame took 0.2-1.6 s in the 900-pair Table 1 as recorded, some on shared cores,
+    experiments/results/table1_pl1_*)."""
     step_mm: float = 2.0
     """Std of the random-walk motion model per world axis and frame, mm (as PHOG)."""
     n_templates: int = 10
