@@ -12,7 +12,7 @@ the paper's figures under each patient (table1_xray.PAPER_TABLE1_PX), and its th
 from these per-patient means, as table1_xray.findings states them. Medians and p95 are not
 pooled (a row keeps only its own); the part-tables have them per sequence.
 
-A method that ran on only some sequences (Pl1: the regular pattern only) is pooled over those,
+A method that ran on only some sequences (none in the committed parts now) is pooled over those,
 the table says so, and it enters only the findings on the patterns where every patient has it.
 
 Run: `python experiments/table1_full.py [--out DIR]` (seconds; reads only committed files).
