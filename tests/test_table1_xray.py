@@ -159,7 +159,7 @@ def test_the_resolution_finding_is_read_in_millimetres_too():
     pattern = (r"\(([\d.]+) px at 256, ([\d.]+) px at 512, .*? in millimetres at the isocenter ([\d.]+) and ([\d.]+) mm, "
                r"pixels of ([\d.]+) and ([\d.]+) mm\)")
     found = [tuple(map(float, m)) for m in re.findall(pattern, md)]
-    assert len(found) == 4  # two families, the whole table and the regular pattern
+    assert len(found) == 2  # the two families (every baseline ran on every sequence: no regular-only section)
     for px256, px512, mm256, mm512, pixel256, pixel512 in found:
         assert pixel256 == pytest.approx(2 * pixel512, abs=1e-3)
         assert mm256 == pytest.approx(px256 * pixel256, abs=0.01)
