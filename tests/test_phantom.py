@@ -310,6 +310,19 @@ def test_anatomy_is_built_once_per_configs_and_stream():
     assert not np.array_equal(other.organs["tumor"].vertices_m, first.organs["tumor"].vertices_m)
 
 
+def test_anatomy_with_trees_builds_on_the_one_without():
+    """The anatomy with lung trees is the one without them (the same mesh objects: built once, as
+    a run's motion check and its phantom ask for both) plus the trees, placed before the tumor,
+    and both leave the rng in the same state (the trees draw nothing)."""
+    bare_rng, full_rng = np.random.default_rng(0), np.random.default_rng(0)
+    bare = build_anatomy(PhantomConfig(lung_trees=False), TumorConfig(), bare_rng)
+    full = build_anatomy(PhantomConfig(), TumorConfig(), full_rng)
+    trees = [name for name in full.organs if name not in bare.organs]
+    assert trees and all(name.split("_")[0] in ("airways", "arteries", "veins") for name in trees), trees
+    assert list(full.organs) == [n for n in bare.organs if n != "tumor"] + trees + ["tumor"]
+    assert all(full.organs[name] is mesh for name, mesh in bare.organs.items())
+    assert full_rng.bit_generator.state == bare_rng.bit_generator.state
+
 def test_slerp_matrix_is_scipys_slerp():
     # The phantom's tumor rotation between two physics steps: scipy's Slerp is the independent
     # reference (rotation vector of the relative rotation, scaled). Pairs from nearly equal

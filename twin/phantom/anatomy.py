@@ -713,7 +713,7 @@ def tumor_mesh(cfg: TumorConfig, rng: np.random.Generator) -> Mesh:
 ANATOMY_CACHE_SIZE = 8
 """Anatomies kept per process (a few MB each)."""
 _BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
-_BUILD_LOCK = threading.Lock()
+_BUILD_LOCK = threading.RLock()   # re-entered: an anatomy with trees builds on the one without
 
 
 def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
@@ -722,7 +722,9 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
 
     Built once per process for the same configs and rng state (the points of a sweep, a scene run
     twice, share one build, most of it the lung trees' growth): the meshes' arrays are read-only,
-    and a cached anatomy leaves rng where the build would have."""
+    and a cached anatomy leaves rng where the build would have. An anatomy with lung trees is the
+    one without them (the same draws: the trees draw nothing) plus the trees, so a run's motion
+    check (twin.phantom.sim.check_motion, without trees) and its phantom share the first part."""
     key = json.dumps([phantom.model_dump(mode="json"), tumor.model_dump(mode="json"), rng.bit_generator.state],
                      sort_keys=True, default=str)
     with _BUILD_LOCK:  # one build at a time: threads asking for the same anatomy wait for it
@@ -743,6 +745,8 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
 
 def _build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
     """build_anatomy's work."""
+    if phantom.lung_trees:
+        return _with_lung_trees(build_anatomy(phantom.model_copy(update={"lung_trees": False}), tumor, rng))
     torso = Torso(phantom.length_mm / 1000, phantom.width_mm / 1000, phantom.depth_mm / 1000)
     th = Thorax(torso)
     organs = {"skin": torso.skin_mesh()}
@@ -769,11 +773,18 @@ def _build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Ge
         raise ScenarioError(
             f"tumor: a {tumor.radius_mm} mm tumor at offset_mm = {list(tumor.offset_mm)} in the {tumor.lobe} "
             f"lobe reaches outside the {side.split('_')[1]} lung (3 mm margin); use a smaller radius_mm or offset")
-    if phantom.lung_trees:
-        from twin.phantom.lung_trees import build_lung_trees, mediastinum_landmarks
-
-        landmarks = mediastinum_landmarks({n: organs[n] for n in lungs}, organs["heart"], torso.y_top)
-        radius = float(np.linalg.norm(body.vertices_m, axis=1).max())
-        organs.update(build_lung_trees(organs, landmarks, center, radius))
     organs["tumor"] = Mesh(vertices_m=moved, faces=body.faces)
     return Anatomy(torso=torso, organs=organs, lungs=lungs, tumor_center_m=center, tumor_body=body)
+
+
+def _with_lung_trees(anatomy: Anatomy) -> Anatomy:
+    """The anatomy with its lungs' trees (twin.phantom.lung_trees) before the tumor, the organs'
+    order of a build that grows them."""
+    from twin.phantom.lung_trees import build_lung_trees, mediastinum_landmarks
+
+    organs = {name: mesh for name, mesh in anatomy.organs.items() if name != "tumor"}
+    landmarks = mediastinum_landmarks({n: organs[n] for n in anatomy.lungs}, organs["heart"], anatomy.torso.y_top)
+    radius = float(np.linalg.norm(anatomy.tumor_body.vertices_m, axis=1).max())
+    organs.update(build_lung_trees(organs, landmarks, anatomy.tumor_center_m, radius))
+    organs["tumor"] = anatomy.organs["tumor"]
+    return replace(anatomy, organs=organs, lungs=dict(anatomy.lungs))
