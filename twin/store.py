@@ -185,10 +185,14 @@ def _blocks(shape: tuple[int, ...], itemsize: int, max_bytes: int):
 
 def write_npz(path: Path, arrays: Mapping[str, object], block_bytes: int = CHUNK_BYTES) -> None:
     """Write arrays (NumPy or Zarr) as a compressed .npz, one block of at most block_bytes read
-    at a time. Written to a temporary name and renamed, so a reader never sees half a file."""
+    at a time. Written to a temporary name and renamed, so a reader never sees half a file.
+    Deflate level 1: the ground truth is float data that any level shrinks by about a quarter
+    (the default 20 s run's 76.8 MB: 55.9 MB at level 1, 55.6 MB at numpy's level 6), and level 1
+    takes 1.9 s of CPU where level 6 takes 2.6 s (experiments/results/notes/run_speed.md)."""
     path = Path(path)
     partial = path.with_name(path.name + ".partial")
-    with zipfile.ZipFile(partial, mode="w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
+    with zipfile.ZipFile(partial, mode="w", compression=zipfile.ZIP_DEFLATED, compresslevel=1,
+                         allowZip64=True) as archive:
         for name, array in arrays.items():
             dtype, shape = np.dtype(array.dtype), tuple(int(n) for n in array.shape)
             header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}

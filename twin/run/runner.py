@@ -22,6 +22,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from twin.blas import one_thread_per_library
 from twin.config import Scenario, flat_parameters
 from twin.groundtruth import open_gt, open_gt_store
 from twin.phantom import Phantom, PhantomState, check_motion
@@ -297,9 +298,17 @@ def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", p
     holds at most npz_budget_bytes is written as its .npz at the end (twin.run.folder). parallel:
     as in `simulate`. Wall time per stage goes to twin.stages (Rerun logging as `rerun`, the
     pipelines' post-run work as `<pipeline>.run`, the run folder's files as `write`)."""
+    check_motion(scenario, random_streams(scenario).phantom)  # refused before a run folder exists
+    with one_thread_per_library():  # the run's lanes and processes keep the cores busy (twin.blas)
+        return _run_into_folder(scenario, out_dir, rerun, progress, save_obs, chunk_bytes, npz_budget_bytes,
+                                parallel)
+
+
+def _run_into_folder(scenario: Scenario, out_dir: Path, rerun: RerunMode, progress: bool, save_obs: bool,
+                     chunk_bytes: int, npz_budget_bytes: int, parallel: bool | None) -> RunResult:
+    """run_scenario's work, once the scenario's motion is checked."""
     from twin.viz import RunRecorder  # the only Rerun import site
 
-    check_motion(scenario, random_streams(scenario).phantom)  # refused before a run folder exists
     folder = RunFolder(out_dir)
     folder.start(scenario)
     rrd = folder.recording if rerun == "save" else None
