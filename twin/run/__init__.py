@@ -1,11 +1,29 @@
 """Running a scenario: the sensor registry (`sensors`), the Pipeline protocol and its registry
-(`pipelines`), and the runner that simulates, scores and writes the run folder (`runner`)."""
+(`pipelines`), and the runner that simulates, scores and writes the run folder (`runner`).
 
-from twin.run.pipelines import PIPELINES, Pipeline, register_pipeline, unregister_pipeline
-from twin.run.runner import (PipelineError, RerunMode, RunResult, Simulation, default_out_dir, random_streams,
-                             run_scenario, simulate)
-from twin.run.sensors import SENSORS, sample
+The names below are imported on first use (PEP 562): a process that needs only a light module of
+this package, such as the front end's child (`consumer_process`), does not import the runner and
+everything it needs (~1.5 CPU-s)."""
 
-__all__ = ["PIPELINES", "Pipeline", "PipelineError", "RerunMode", "RunResult", "SENSORS", "Simulation",
-           "default_out_dir", "random_streams", "register_pipeline", "run_scenario", "sample", "simulate",
-           "unregister_pipeline"]
+from __future__ import annotations
+
+import importlib
+
+_WHERE = {"PIPELINES": "pipelines", "Pipeline": "pipelines", "register_pipeline": "pipelines",
+          "unregister_pipeline": "pipelines", "PipelineError": "runner", "RerunMode": "runner",
+          "RunResult": "runner", "Simulation": "runner", "default_out_dir": "runner", "random_streams": "runner",
+          "run_scenario": "runner", "simulate": "runner", "SENSORS": "sensors", "sample": "sensors"}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module 'twin.run' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"twin.run.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE))

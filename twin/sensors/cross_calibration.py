@@ -58,9 +58,11 @@ PLACEMENT_TRACKER_SAMPLES = 10
 
 
 def marker_mask(color: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels whose color is a marker's (achromatic and not dark)."""
-    c = color.astype(np.int16)
-    hi, lo = c.max(axis=2), c.min(axis=2)
+    """(H, W) bool: pixels whose color is a marker's (achromatic and not dark). Channel by
+    channel: numpy's max over a last axis of 3 is ~10x slower (11 ms a Kinect frame)."""
+    r, g, b = color[..., 0], color[..., 1], color[..., 2]
+    hi = np.maximum(np.maximum(r, g), b).astype(np.int16)
+    lo = np.minimum(np.minimum(r, g), b).astype(np.int16)
     return (hi > MARKER_MIN_LEVEL) & ((hi - lo) < MARKER_COLOR_SPREAD * hi)
 
 
