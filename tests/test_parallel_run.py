@@ -222,13 +222,15 @@ def test_no_front_end_process_outlives_a_run_that_fails_before_taking_its_result
 
 
 def test_the_front_end_process_imports_no_runner():
-    """The front end's child process starts from twin.run.consumer_process: importing it must not
-    pull in the runner, MuJoCo or the trackers (twin.run's names load on first use), which cost
-    the child ~1.5 CPU-s of a run."""
+    """The front end's child process starts from twin.run.consumer_process and the front end
+    (twin.surface.pipeline): importing them must not pull in the runner, MuJoCo, the trackers or
+    stages 10-14's scipy.signal and scikit-learn (twin.run's and twin.surface's names load on
+    first use), which cost the child ~2 CPU-s of a run."""
     import subprocess
     import sys
 
-    code = ("import sys, twin.run.consumer_process; "
-            "print(sorted(m for m in ('twin.run.runner', 'mujoco', 'twin.tracking', 'rerun') if m in sys.modules))")
+    code = ("import sys, twin.run.consumer_process, twin.surface.pipeline; "
+            "print(sorted(m for m in ('twin.run.runner', 'mujoco', 'twin.tracking', 'rerun', 'scipy.signal', 'sklearn') "
+            "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out
