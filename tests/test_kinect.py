@@ -384,6 +384,34 @@ def test_compiled_edges_band_and_incidence_match_numpy(phantom_rig, state):
     assert np.abs(truth.cos_incidence - cos).max() <= 2 * np.finfo(np.float32).eps
 
 
+
+def test_compiled_shading_is_opencvs(phantom_rig, state):
+    # The label pass's color (tof_kernels.shade) against the OpenCV formulation it replaced:
+    # OpenCV's saturating multiply with scale 1/255 on all 256 x 256 (albedo, light) pairs, then
+    # whole frames (a rendered torso with markers, and random labels and incidences) exactly.
+    import cv2
+
+    from twin.sensors import kinect, tof_kernels
+
+    def shade_opencv(label, cos):
+        albedo = cv2.LUT(cv2.cvtColor(label, cv2.COLOR_GRAY2RGB), kinect._ALBEDO_LUT_U8)
+        light = (np.float32(255 * kinect.SHADING_AMBIENT)
+                 + np.float32(255 * (1.0 - kinect.SHADING_AMBIENT)) * cos).astype(np.uint8)
+        light[label == 0] = 255
+        return cv2.multiply(albedo, cv2.cvtColor(light, cv2.COLOR_GRAY2RGB), scale=1.0 / 255.0)
+
+    a, b = np.meshgrid(np.arange(256, dtype=np.float32), np.arange(256, dtype=np.float32), indexing="ij")
+    product = cv2.multiply(a.astype(np.uint8), b.astype(np.uint8), scale=1.0 / 255.0)
+    assert np.array_equal(np.rint(a * b * np.float32(1.0 / 255.0)).astype(np.uint8), product)
+    clean, truth = phantom_rig.render(state, 0)
+    assert np.array_equal(clean.color, shade_opencv(truth.label, truth.cos_incidence))
+    rng = np.random.default_rng(3)
+    label = rng.choice(np.array([LABEL_NONE, LABEL_SKIN, LABEL_BED, LABEL_MARKER0, LABEL_MARKER0 + 5, 7], np.uint8),
+                       (424, 512))
+    cos = rng.random((424, 512), dtype=np.float32)
+    cos[:4] = 1.0
+    assert np.array_equal(kinect.shade(label, cos), shade_opencv(label, cos))
+    assert tof_kernels.shade.nopython_signatures  # compiled, not the OpenCV fallback
 def test_lateral_jitter_moves_edges_only_and_the_color_follows():
     rig, (clean, truth) = _step_scene(("lateral",))
     with rig:

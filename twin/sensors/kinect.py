@@ -456,11 +456,12 @@ def shade(label: np.ndarray, cos_incidence: np.ndarray, albedo_rgb: np.ndarray |
     """
     import cv2
 
-    if albedo_rgb is None:
-        albedo = cv2.LUT(cv2.cvtColor(label, cv2.COLOR_GRAY2RGB), _ALBEDO_LUT_U8)
-    else:
-        albedo = np.array(albedo_rgb, dtype=np.uint8, order="C")
-        albedo[label == 0] = ALBEDO_RGB[LABEL_NONE]
+    if albedo_rgb is None:  # compiled: one pass (the OpenCV calls below took ~1 ms a frame)
+        return tof_kernels.shade(np.ascontiguousarray(label), np.ascontiguousarray(cos_incidence, np.float32),
+                                 _ALBEDO_LUT_U8.reshape(256, 3), np.float32(255 * SHADING_AMBIENT),
+                                 np.float32(255 * (1.0 - SHADING_AMBIENT)))
+    albedo = np.array(albedo_rgb, dtype=np.uint8, order="C")
+    albedo[label == 0] = ALBEDO_RGB[LABEL_NONE]
     light = np.float32(255 * SHADING_AMBIENT) + np.float32(255 * (1.0 - SHADING_AMBIENT)) * cos_incidence
     light = light.astype(np.uint8)
     light[label == 0] = 255

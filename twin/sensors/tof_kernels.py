@@ -69,6 +69,24 @@ def incidence(z, rays, fx, fy):
     return cos
 
 
+@numba.njit(**_JIT)
+def shade(label, cos, albedo_lut, ambient, diffuse):
+    """(H, W, 3) uint8 albedo x light of twin.sensors.kinect.shade's label pass: light =
+    uint8(ambient + diffuse cos) (float32, truncated), 255 on the background (label 0); each
+    channel rint(albedo x light / 255) in float32, which is OpenCV's saturating multiply with
+    scale 1/255 on every one of the 256 x 256 pairs (checked exhaustively in tests/test_kinect.py)."""
+    h, w = label.shape
+    out = np.empty((h, w, 3), np.uint8)
+    inv = np.float32(1.0 / 255.0)
+    for i in range(h):
+        for j in range(w):
+            k = label[i, j]
+            light = np.float32(255.0) if k == 0 else np.float32(np.uint8(ambient + diffuse * cos[i, j]))
+            for c in range(3):
+                out[i, j, c] = np.uint8(np.rint(np.float32(albedo_lut[k, c]) * light * inv))
+    return out
+
+
 # --- the corruption ------------------------------------------------------------------------------
 
 
