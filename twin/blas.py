@@ -37,9 +37,11 @@ def one_blas_thread():
 
 @contextlib.contextmanager
 def one_thread_per_library() -> Iterator[None]:
-    """Context limiting BLAS (numpy's and scipy's) and OpenCV to one thread each, as a run wants:
-    their results do not depend on it (OpenBLAS splits a product's outputs, not its sums; OpenCV's
-    parallel loops split rows), and the previous counts are restored at exit."""
+    """Context limiting BLAS (numpy's and scipy's) and OpenCV to one thread each, as a run wants;
+    the previous counts are restored at exit. A BLAS result can change in its last bits with the
+    thread count (the surface pipeline's LLE coordinates by ~6e-15 between one thread and two):
+    with one, a run's results no longer depend on the machine's cores, and its parallel and serial
+    modes, both under this context, stay the same bit for bit."""
     import cv2
 
     cv_threads = cv2.getNumThreads()

@@ -7,7 +7,8 @@ takes long to start, a process); lets it `attach` to the sensors before the phan
 causal pipeline subscribes to a sensor's frames there and may add samplers of its own, such as
 a planning channel); `finish`es the causal ones when the stream ends; and after the simulation
 calls `run`, which returns the estimates.npz arrays and its metrics section (scored by
-twin.scoring against the truth the runner hands it). A pipeline that cannot run on this input
+twin.scoring against the truth the runner hands it); a pipeline whose `run` reads another's
+estimates names it in `reads_pipelines` (in a parallel run the others run at once, on threads). A pipeline that cannot run on this input
 raises one of its `input_errors`: the run keeps everything else, the section holds only the
 `error`, and the run's status names it. A pipeline's optional `close()` is called once the
 pipelines have run, also when the run fails (a process to end).
@@ -40,6 +41,8 @@ class Pipeline(Protocol):
     """Fed frame by frame during the run (True) or run on the finished observations (False)."""
     input_errors: tuple[type[Exception], ...]
     """Errors that mean "this input is not enough": recorded, not raised."""
+    # Optional: reads_pipelines, the names of the pipelines whose estimates its `run` reads
+    # (it runs after them; the others may run at once in a parallel run).
 
     def attach(self, sim: Simulation, rng: np.random.Generator) -> list:
         """Before stepping: subscribe to sensors; returns extra samplers to step with them."""
@@ -59,7 +62,8 @@ PipelineFactory = Callable[[Scenario], "Pipeline | None"]
 
 PIPELINES: dict[str, PipelineFactory] = {}
 """name -> factory(scenario) -> the pipeline, or None where the scenario does not ask for it.
-In registration order, which is the order pipelines run in."""
+In registration order: the order pipelines run in on one thread and their results are merged
+in; in a parallel run those without `reads_pipelines` run at once (twin.run.runner)."""
 
 
 def register_pipeline(name: str) -> Callable[[PipelineFactory], PipelineFactory]:
@@ -314,9 +318,10 @@ class HybridPipeline:
     streams (the marker tracker's samples, the surface pipeline's features) and intermittent
     localizations (an X-ray tracker's per-pair estimates, or the oracle); scored against the
     true tumor at every surrogate frame (twin.scoring.hybrid). Runs after the tracking and
-    surface pipelines (registration order) and reads their estimates."""
+    surface pipelines (`reads_pipelines`) and reads their estimates."""
 
     name, section, consumes, causal = "hybrid", "hybrid", ("markers", "xray", "kinect"), False
+    reads_pipelines = ("tracking", "surface")
 
     def __init__(self, scenario: Scenario):
         from twin.hybrid import HybridInputError

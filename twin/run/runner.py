@@ -290,6 +290,28 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     return sim
 
 
+def _run_pipelines(sim: Simulation, truth: dict[str, np.ndarray], scenario: Scenario, recorder) -> list[tuple]:
+    """Each pipeline's `run` after the simulation, in registration order: ((arrays, section), None),
+    or (None, error) for one of its input errors. In a parallel run the pipelines that read no
+    other pipeline's estimates (no `reads_pipelines`) run at once, each on a thread (the X-ray
+    trackers beside the surface estimate: each has its own copy of the pipelines' stream, so the
+    results are the same bit for bit), and the others after them."""
+    def one(pipeline) -> tuple:
+        try:
+            with stage(f"{pipeline.name}.run"):
+                return pipeline.run(sim, truth, random_streams(scenario).pipelines, recorder), None
+        except pipeline.input_errors as error:
+            return None, error
+
+    if not sim.parallel:
+        return [one(pipeline) for pipeline in sim.pipelines]
+    first = [pipeline for pipeline in sim.pipelines if not getattr(pipeline, "reads_pipelines", ())]
+    with futures.ThreadPoolExecutor(max_workers=max(1, len(first)), thread_name_prefix="twin-pipeline") as pool:
+        started = {pipeline.name: pool.submit(one, pipeline) for pipeline in first}
+        done = {name: job.result() for name, job in started.items()}
+    return [done[pipeline.name] if pipeline.name in done else one(pipeline) for pipeline in sim.pipelines]
+
+
 def run_scenario(scenario: Scenario, out_dir: Path, rerun: RerunMode = "save", progress: bool = False,
                  save_obs: bool = False, chunk_bytes: int = CHUNK_BYTES,
                  npz_budget_bytes: int = NPZ_BUDGET_BYTES, parallel: bool | None = None) -> RunResult:
@@ -336,14 +358,12 @@ def _run_into_folder(scenario: Scenario, out_dir: Path, rerun: RerunMode, progre
             # while the pipelines read it; the store is removed once both are done.
             copying = writer.submit(_timed_copy, folder, npz_budget_bytes)
             failures: list[str] = []
-            for pipeline in sim.pipelines:
-                try:
-                    with stage(f"{pipeline.name}.run"):
-                        arrays, section = pipeline.run(sim, truth, random_streams(scenario).pipelines, recorder)
-                except pipeline.input_errors as error:
+            for pipeline, (result, error) in zip(sim.pipelines, _run_pipelines(sim, truth, scenario, recorder)):
+                if error is not None:
                     sensor_metrics[pipeline.section] = {"error": str(error)}
                     failures.append(f"{pipeline.name}: {error}")
                     continue
+                arrays, section = result
                 estimates.update(arrays)
                 sensor_metrics.setdefault(pipeline.section, {}).update(section)
             sim.close_pipelines()
