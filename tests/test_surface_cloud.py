@@ -241,6 +241,21 @@ def test_fuse_segmented_is_segment_of_fuse_point_for_point():
     np.testing.assert_array_equal(got.points_m, expected.points_m)
     np.testing.assert_array_equal(got.colors, expected.colors)
     np.testing.assert_array_equal(got.camera, expected.camera)
+    # Skin colors in an inner window over a smooth relief (neighbours within the filter's range
+    # sigma, so the filter mixes them): the filter runs on that window plus half its kernel only,
+    # and the points must still be those of the whole image's filter.
+    v, u = np.mgrid[0:424, 0:512]
+    window = [DepthFrame(t_s=0.0, camera=f.camera,
+                         depth_m=(0.7 + 0.05 * np.sin(u / 40.0) * np.cos(v / 30.0)
+                                  + rng.normal(0.0, 0.002, f.depth_m.shape)).astype(np.float32),
+                         color=np.where(((v > 120) & (v < 250) & (u > 150) & (u < 370))[..., None],
+                                        np.array(SKIN, np.uint8), np.array(COUCH, np.uint8)).astype(np.uint8))
+              for f in frames]
+    expected = segment(fuse(window, scene, DenoiseParams(), correction), scene, params)
+    got = fuse_segmented(window, scene, DenoiseParams(), params, correction)
+    assert len(got) > 10000
+    np.testing.assert_array_equal(got.points_m, expected.points_m)
+    np.testing.assert_array_equal(got.camera, expected.camera)
     couch = [DepthFrame(t_s=0.0, camera=f.camera, depth_m=f.depth_m, color=np.zeros_like(f.color)) for f in frames]
     with pytest.raises(SurfaceInputError, match="segmentation left no point"):
         fuse_segmented(couch, scene, DenoiseParams(), params)

@@ -23,7 +23,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from twin.camera import Intrinsics, depth_to_points
-from twin.surface.fast_kernels import skin_points
+from twin.surface.fast_kernels import skin_box, skin_points
 from twin.surface.mls_kernel import mls_fit
 from twin.surface.voxel import SurfaceInputError
 
@@ -303,7 +303,9 @@ def fuse_segmented(frames: Sequence[DepthFrame], scene: CloudScene, denoise: Den
     pass per unit over its filtered pixels (twin.surface.fast_kernels.skin_points): the color
     rule is applied to a pixel before it is back-projected and the box after, so only
     skin-colored pixels (about half of each image) become points. Each point depends on its
-    pixel alone, so back-projecting fewer changes none."""
+    pixel alone, so back-projecting fewer changes none; and each filtered depth on its window
+    alone, so the filter runs on the box of the skin-colored pixels plus half a window
+    (`skin_box`, ~12 % of a default image: 0.3 ms against 1.8 ms a unit)."""
     points, colors, cams = [], [], []
     any_valid = False
     box_min = np.array([0.0, params.y_range_m[0], params.min_height_m])
@@ -315,11 +317,19 @@ def fuse_segmented(frames: Sequence[DepthFrame], scene: CloudScene, denoise: Den
         if cam_correction is not None:
             pose = cam_correction[f.camera] @ pose
         intrinsics = Intrinsics.from_matrix(scene.K, f.depth_m.shape)
-        p, c, valid = skin_points(bilateral_depth(f.depth_m, denoise), np.ascontiguousarray(f.color, np.uint8),
-                                  float(intrinsics.fx_px), float(intrinsics.fy_px), float(intrinsics.cx_px),
-                                  float(intrinsics.cy_px), np.ascontiguousarray(pose, np.float64),
-                                  np.asarray(scene.bed_shift_m, np.float64), box_min, box_max,
-                                  float(params.min_red_chromaticity), int(params.min_red_minus_blue))
+        color = np.ascontiguousarray(f.color, np.uint8)
+        rule = float(params.min_red_chromaticity), int(params.min_red_minus_blue)
+        v0, v1, u0, u1, valid = skin_box(f.depth_m, color, *rule)
+        # The filter on the skin pixels' box and its half window only: a pixel's filtered depth is
+        # a function of its window, so the box's pixels are those of the whole image's filter.
+        half = denoise.bilateral_kernel_px // 2
+        rows = slice(max(v0 - half, 0), min(v1 + half, f.depth_m.shape[0]))
+        cols = slice(max(u0 - half, 0), min(u1 + half, f.depth_m.shape[1]))
+        # (u - cx) with the crop's origin moved into cx: exact in float64, so the same points
+        p, c, _ = skin_points(bilateral_depth(f.depth_m[rows, cols], denoise), np.ascontiguousarray(color[rows, cols]),
+                              float(intrinsics.fx_px), float(intrinsics.fy_px), float(intrinsics.cx_px) - cols.start,
+                              float(intrinsics.cy_px) - rows.start, np.ascontiguousarray(pose, np.float64),
+                              np.asarray(scene.bed_shift_m, np.float64), box_min, box_max, *rule)
         any_valid = any_valid or valid > 0
         points.append(p)
         colors.append(c)

@@ -1,6 +1,8 @@
 """The fast path's per-pixel and per-column passes, compiled (twin.surface.cloud.fuse_segmented,
 twin.surface.heightfield).
 
+- `skin_box`: the rows and columns that hold a unit's skin-colored valid pixels, so that the
+  bilateral filter runs on that box (plus its half window) only: ~12 % of a default image.
 - `skin_points`: stage 1-2a's back-projection (eq. 1-2) and stage 4's rules for one unit's
   filtered depth image, in one pass over the pixels: the skin-colored valid pixels, row-major,
   back-projected and moved to world, kept where they lie in the thoracoabdominal box. The
@@ -28,6 +30,32 @@ import numba
 import numpy as np
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _skin_colored(color, v, u, min_red_chromaticity, min_red_minus_blue):
+    """Stage 4's color rule at pixel (v, u) (twin.surface.cloud.segment's, in int32)."""
+    r, g, b = np.int32(color[v, u, 0]), np.int32(color[v, u, 1]), np.int32(color[v, u, 2])
+    return r >= min_red_chromaticity * max(r + g + b, np.int32(1)) and r - b >= min_red_minus_blue
+
+
+@numba.njit(cache=True, nogil=True)
+def skin_box(depth, color, min_red_chromaticity, min_red_minus_blue):
+    """(v0, v1, u0, u1, valid pixel count) of one unit's raw depth (m, 0 invalid) and RGB: the
+    rows [v0, v1) and columns [u0, u1) spanning its valid skin-colored pixels (v0 = v1 = 0 when
+    there is none), the only pixels `skin_points` keeps."""
+    h, w = depth.shape
+    v0, v1, u0, u1, valid = h, 0, w, 0, 0
+    for v in range(h):
+        for u in range(w):
+            if not depth[v, u] > 0:
+                continue
+            valid += 1
+            if _skin_colored(color, v, u, min_red_chromaticity, min_red_minus_blue):
+                v0, v1, u0, u1 = min(v0, v), max(v1, v + 1), min(u0, u), max(u1, u + 1)
+    if v1 == 0:
+        return 0, 0, 0, 0, valid
+    return v0, v1, u0, u1, valid
+
+
 @numba.njit(cache=True, nogil=True)
 def skin_points(depth, color, fx, fy, cx, cy, world_from_cam, bed_shift_m, box_min, box_max,
                 min_red_chromaticity, min_red_minus_blue):
@@ -47,8 +75,7 @@ def skin_points(depth, color, fx, fy, cx, cy, world_from_cam, bed_shift_m, box_m
             if not z32 > 0:
                 continue
             valid += 1
-            r, g, b = np.int32(color[v, u, 0]), np.int32(color[v, u, 1]), np.int32(color[v, u, 2])
-            if not (r >= min_red_chromaticity * max(r + g + b, np.int32(1)) and r - b >= min_red_minus_blue):
+            if not _skin_colored(color, v, u, min_red_chromaticity, min_red_minus_blue):
                 continue
             z = np.float64(z32)
             x = (u - cx) / fx * z
