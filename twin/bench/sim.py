@@ -12,6 +12,7 @@ import numpy as np
 from twin.config import load_scenario
 from twin.provenance import relative_path
 from twin.run import simulate
+from twin.stages import CLOCK
 
 
 def bench_sim(scenario_path: Path, seconds: float) -> dict:
@@ -33,15 +34,17 @@ def bench_sim(scenario_path: Path, seconds: float) -> dict:
     bare_step_ms = (time.perf_counter() - started) / steps * 1e3
 
     def timed(recorder) -> float:
+        """simulate()'s wall time less its own set-up (its phantom build, `setup` in twin.stages):
+        a build measured apart is no reference, as the anatomy is cached after the first one."""
+        CLOCK.reset()
         started = time.perf_counter()
         simulate(sc, recorder, sensors=False)
-        return time.perf_counter() - started
+        return time.perf_counter() - started - CLOCK.totals()["setup"]["s"]
 
-    # simulate() builds its own phantom: subtract the build time measured above.
-    wall = timed(None) - build_s
+    wall = timed(None)
     with tempfile.TemporaryDirectory() as tmp:
         with RunRecorder(run_name="bench", mode="save", rrd_path=Path(tmp) / "bench.rrd") as recorder:
-            wall_rerun = timed(recorder) - build_s
+            wall_rerun = timed(recorder)
     timestep = sc.phantom.timestep_s
     return {
         "benchmark": "sim",
