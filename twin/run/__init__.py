@@ -7,7 +7,7 @@ everything it needs (~1.5 CPU-s)."""
 
 from __future__ import annotations
 
-import importlib
+from twin.lazy import lazy_names
 
 _WHERE = {"PIPELINES": "pipelines", "Pipeline": "pipelines", "register_pipeline": "pipelines",
           "unregister_pipeline": "pipelines", "PipelineError": "runner", "RerunMode": "runner",
@@ -16,14 +16,4 @@ _WHERE = {"PIPELINES": "pipelines", "Pipeline": "pipelines", "register_pipeline"
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module 'twin.run' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"twin.run.{_WHERE[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_names(__name__, _WHERE, globals())

@@ -34,7 +34,7 @@ Errors: bad input raises `SurfaceInputError` (a ValueError), one line.
 
 from __future__ import annotations
 
-import importlib
+from twin.lazy import lazy_names
 
 _WHERE = {
     "CausalPhaseDetector": "correlation",
@@ -88,14 +88,4 @@ scipy.signal and scikit-learn (~1 CPU-s)."""
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module 'twin.surface' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"twin.surface.{_WHERE[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_names(__name__, _WHERE, globals())
