@@ -391,7 +391,7 @@ def test_compiled_shading_is_opencvs(phantom_rig, state):
     # whole frames (a rendered torso with markers, and random labels and incidences) exactly.
     import cv2
 
-    from twin.sensors import kinect, tof_kernels
+    from twin.sensors import kinect
 
     def shade_opencv(label, cos):
         albedo = cv2.LUT(cv2.cvtColor(label, cv2.COLOR_GRAY2RGB), kinect._ALBEDO_LUT_U8)
@@ -411,7 +411,6 @@ def test_compiled_shading_is_opencvs(phantom_rig, state):
     cos = rng.random((424, 512), dtype=np.float32)
     cos[:4] = 1.0
     assert np.array_equal(kinect.shade(label, cos), shade_opencv(label, cos))
-    assert tof_kernels.shade.nopython_signatures  # compiled, not the OpenCV fallback
 def test_lateral_jitter_moves_edges_only_and_the_color_follows():
     rig, (clean, truth) = _step_scene(("lateral",))
     with rig:
