@@ -14,6 +14,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
         os.environ.setdefault(name, "1")
 
 ROOT = Path(__file__).resolve().parents[1]
+# Anatomies built by the tests are kept between test processes here, not in the user's cache
+# (twin.phantom.anatomy; the key holds the anatomy code, so a changed build is never loaded).
+os.environ.setdefault("TWIN_CACHE_DIR", str(ROOT / ".pytest_cache" / "twin"))
 SCENES = sorted((ROOT / "scenes").glob("*.toml"))
 
 

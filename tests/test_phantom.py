@@ -1,4 +1,6 @@
+import os
 import re
+from collections import OrderedDict
 
 import mujoco
 import numpy as np
@@ -310,10 +312,15 @@ def test_anatomy_is_built_once_per_configs_and_stream():
     assert not np.array_equal(other.organs["tumor"].vertices_m, first.organs["tumor"].vertices_m)
 
 
-def test_anatomy_with_trees_builds_on_the_one_without():
+def test_anatomy_with_trees_builds_on_the_one_without(monkeypatch):
     """The anatomy with lung trees is the one without them (the same mesh objects: built once, as
     a run's motion check and its phantom ask for both) plus the trees, placed before the tumor,
-    and both leave the rng in the same state (the trees draw nothing)."""
+    and both leave the rng in the same state (the trees draw nothing). Built here, not loaded:
+    nothing in the process or on disk."""
+    from twin.phantom import anatomy
+
+    monkeypatch.setattr(anatomy, "_BUILT", OrderedDict())
+    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, "off")
     bare_rng, full_rng = np.random.default_rng(0), np.random.default_rng(0)
     bare = build_anatomy(PhantomConfig(lung_trees=False), TumorConfig(), bare_rng)
     full = build_anatomy(PhantomConfig(), TumorConfig(), full_rng)
@@ -322,6 +329,45 @@ def test_anatomy_with_trees_builds_on_the_one_without():
     assert list(full.organs) == [n for n in bare.organs if n != "tumor"] + trees + ["tumor"]
     assert all(full.organs[name] is mesh for name, mesh in bare.organs.items())
     assert full_rng.bit_generator.state == bare_rng.bit_generator.state
+
+def test_anatomy_is_kept_on_disk_for_later_processes(monkeypatch, tmp_path):
+    """A build is written to the cache folder and loaded by a later process (here: the same one
+    with its in-memory cache emptied and the builder broken) with the same meshes and rng state;
+    an unreadable file is rebuilt, and another config is another file."""
+    from twin.phantom import anatomy
+
+    cfg, tumor = PhantomConfig(resolution="coarse", lung_trees=False), TumorConfig(shape="polytope")
+    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, str(tmp_path))
+    monkeypatch.setattr(anatomy, "_BUILT", OrderedDict())
+    built_rng = np.random.default_rng(11)
+    built = build_anatomy(cfg, tumor, built_rng)
+    kept = list((tmp_path / "anatomy").glob("*.pickle"))
+    assert len(kept) == 1
+
+    real_build = anatomy._build_anatomy
+    monkeypatch.setattr(anatomy, "_BUILT", OrderedDict())
+    monkeypatch.setattr(anatomy, "_build_anatomy", lambda *a: pytest.fail("rebuilt instead of loaded"))
+    loaded_rng = np.random.default_rng(11)
+    loaded = build_anatomy(cfg, tumor, loaded_rng)
+    assert list(loaded.organs) == list(built.organs)
+    assert all(np.array_equal(loaded.organs[n].vertices_m, m.vertices_m) and np.array_equal(loaded.organs[n].faces, m.faces)
+               for n, m in built.organs.items())
+    assert loaded_rng.bit_generator.state == built_rng.bit_generator.state
+    with pytest.raises(ValueError, match="read-only"):
+        loaded.organs["skin"].vertices_m[0, 0] = 1.0
+
+    kept[0].write_bytes(b"not a pickle")
+    monkeypatch.setattr(anatomy, "_BUILT", OrderedDict())
+    monkeypatch.setattr(anatomy, "_build_anatomy", real_build)
+    rebuilt = build_anatomy(cfg, tumor, np.random.default_rng(11))
+    assert np.array_equal(rebuilt.organs["tumor"].vertices_m, built.organs["tumor"].vertices_m)
+    build_anatomy(cfg, tumor, np.random.default_rng(12))
+    assert len(list((tmp_path / "anatomy").glob("*.pickle"))) == 2
+    monkeypatch.setattr(anatomy, "ANATOMIES_KEPT", 2)   # the least recently used go beyond the bound
+    os.utime(kept[0], (1.0, 1.0))
+    build_anatomy(cfg, tumor, np.random.default_rng(13))
+    assert len(list((tmp_path / "anatomy").glob("*.pickle"))) == 2 and not kept[0].exists()
+
 
 def test_slerp_matrix_is_scipys_slerp():
     # The phantom's tumor rotation between two physics steps: scipy's Slerp is the independent

@@ -21,10 +21,15 @@ inside the skin, except the tumor, which lies inside its lung (tests check all o
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
 import json
+import os
+import pickle
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -715,6 +720,70 @@ ANATOMY_CACHE_SIZE = 8
 _BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
 _BUILD_LOCK = threading.RLock()   # re-entered: an anatomy with trees builds on the one without
 
+CACHE_DIR_ENV = "TWIN_CACHE_DIR"
+"""Environment variable: the folder where built anatomies are kept between processes (default
+$XDG_CACHE_HOME/twin, else ~/.cache/twin); "off" keeps none."""
+
+ANATOMIES_KEPT = 200
+"""Anatomies kept on disk (1-2 MB each); beyond it the least recently used go."""
+
+_CODE = ("anatomy.py", "lung_trees.py", "state.py")
+_LIBRARIES = ("numpy", "scipy", "trimesh", "manifold3d", "numba")
+"""What a build is, besides its configs and rng state: these modules' source and these versions."""
+
+
+def anatomy_cache_dir() -> Path | None:
+    """The folder of the anatomies kept between processes, or None (CACHE_DIR_ENV = "off")."""
+    value = os.environ.get(CACHE_DIR_ENV, "")
+    if value == "off":
+        return None
+    if value:
+        return Path(value)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "twin"
+
+
+def _kept_path(key: str) -> Path | None:
+    folder = anatomy_cache_dir()
+    if folder is None:
+        return None
+    digest = hashlib.sha256(key.encode())
+    for name in _CODE:
+        digest.update((Path(__file__).parent / name).read_bytes())
+    for library in _LIBRARIES:
+        digest.update(f"{library} {importlib.metadata.version(library)}".encode())
+    return folder / "anatomy" / f"{digest.hexdigest()}.pickle"
+
+
+def _load_kept(path: Path | None) -> tuple[Anatomy, dict] | None:
+    """The kept (anatomy, rng state after it), or None: missing, or unreadable (rebuilt)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        with path.open("rb") as file:
+            kept = pickle.load(file)
+        os.utime(path)  # recently used
+        return kept
+    except Exception:  # noqa: BLE001 - a truncated or foreign file is rebuilt, never trusted
+        return None
+
+
+def _keep(path: Path | None, built: tuple[Anatomy, dict]) -> None:
+    """Write the build for later processes (a temporary name, then renamed: a reader never sees half
+    a file); a folder that cannot be written keeps nothing."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.partial")
+        with partial.open("wb") as file:
+            pickle.dump(built, file, protocol=pickle.HIGHEST_PROTOCOL)
+        partial.replace(path)
+        kept = sorted(path.parent.glob("*.pickle"), key=lambda p: p.stat().st_mtime)
+        for old in kept[:max(len(kept) - ANATOMIES_KEPT, 0)]:
+            old.unlink(missing_ok=True)
+    except OSError:  # also a file another process removed first
+        pass
+
 
 def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
     """All rest meshes in the bed frame; ScenarioError if the tumor does not fit its lung (3 mm
@@ -724,17 +793,25 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
     twice, share one build, most of it the lung trees' growth): the meshes' arrays are read-only,
     and a cached anatomy leaves rng where the build would have. An anatomy with lung trees is the
     one without them (the same draws: the trees draw nothing) plus the trees, so a run's motion
-    check (twin.phantom.sim.check_motion, without trees) and its phantom share the first part."""
+    check (twin.phantom.sim.check_motion, without trees) and its phantom share the first part.
+    Builds are also kept on disk for later processes (`anatomy_cache_dir`, ~3 s of a default
+    run's set-up), under a key of the configs, the rng state, this package's anatomy code and the
+    libraries' versions, so a changed build never loads an old one."""
     key = json.dumps([phantom.model_dump(mode="json"), tumor.model_dump(mode="json"), rng.bit_generator.state],
                      sort_keys=True, default=str)
     with _BUILD_LOCK:  # one build at a time: threads asking for the same anatomy wait for it
         if key not in _BUILT:
-            anatomy = _build_anatomy(phantom, tumor, rng)
+            path = _kept_path(key)
+            kept = _load_kept(path)
+            if kept is None:
+                kept = _build_anatomy(phantom, tumor, rng), rng.bit_generator.state
+                _keep(path, kept)
+            anatomy = kept[0]
             for mesh in (*anatomy.organs.values(), anatomy.tumor_body):
                 mesh.vertices_m.flags.writeable = False
                 mesh.faces.flags.writeable = False
             anatomy.tumor_center_m.flags.writeable = False
-            _BUILT[key] = anatomy, rng.bit_generator.state
+            _BUILT[key] = kept
             while len(_BUILT) > ANATOMY_CACHE_SIZE:
                 _BUILT.popitem(last=False)
         anatomy, after = _BUILT[key]
