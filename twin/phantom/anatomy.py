@@ -21,6 +21,7 @@ inside the skin, except the tumor, which lies inside its lung (tests check all o
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -742,16 +743,22 @@ def anatomy_cache_dir() -> Path | None:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "twin"
 
 
-def _kept_path(key: str) -> Path | None:
-    folder = anatomy_cache_dir()
-    if folder is None:
-        return None
-    digest = hashlib.sha256(key.encode())
+@functools.cache
+def _code_digest() -> bytes:
+    """sha256 of the anatomy code's source and the libraries' versions (read once a process)."""
+    digest = hashlib.sha256()
     for name in _CODE:
         digest.update((Path(__file__).parent / name).read_bytes())
     for library in _LIBRARIES:
         digest.update(f"{library} {importlib.metadata.version(library)}".encode())
-    return folder / "anatomy" / f"{digest.hexdigest()}.pickle"
+    return digest.digest()
+
+
+def _kept_path(key: str) -> Path | None:
+    folder = anatomy_cache_dir()
+    if folder is None:
+        return None
+    return folder / "anatomy" / f"{hashlib.sha256(_code_digest() + key.encode()).hexdigest()}.pickle"
 
 
 def _load_kept(path: Path | None) -> tuple[Anatomy, dict] | None:

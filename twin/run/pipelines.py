@@ -8,9 +8,9 @@ causal pipeline subscribes to a sensor's frames there and may add samplers of it
 a planning channel); `finish`es the causal ones when the stream ends; and after the simulation
 calls `run`, which returns the estimates.npz arrays and its metrics section (scored by
 twin.scoring against the truth the runner hands it); a pipeline whose `run` reads another's
-estimates names it in `reads_pipelines` (in a parallel run the others run at once, on threads). A pipeline that cannot run on this input
-raises one of its `input_errors`: the run keeps everything else, the section holds only the
-`error`, and the run's status names it. A pipeline's optional `close()` is called once the
+estimates names it in `reads_pipelines` (in a parallel run the others run at once, on threads).
+A pipeline that cannot run on this input raises one of its `input_errors`: the run keeps
+everything else, the section holds only the `error`, and the run's status names it. A pipeline's optional `close()` is called once the
 pipelines have run, also when the run fails (a process to end).
 """
 

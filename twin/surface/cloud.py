@@ -302,7 +302,7 @@ def fuse_segmented(frames: Sequence[DepthFrame], scene: CloudScene, denoise: Den
     the same cloud point for point and in the same order (the errors too), in one compiled
     pass per unit over its filtered pixels (twin.surface.fast_kernels.skin_points): the color
     rule is applied to a pixel before it is back-projected and the box after, so only
-    skin-colored pixels (about half of each image) become points. Each point depends on its
+    skin-colored pixels (~11 % of a default image) become points. Each point depends on its
     pixel alone, so back-projecting fewer changes none; and each filtered depth on its window
     alone, so the filter runs on the box of the skin-colored pixels plus half a window
     (`skin_box`, ~12 % of a default image: 0.3 ms against 1.8 ms a unit)."""
@@ -326,7 +326,7 @@ def fuse_segmented(frames: Sequence[DepthFrame], scene: CloudScene, denoise: Den
         rows = slice(max(v0 - half, 0), min(v1 + half, f.depth_m.shape[0]))
         cols = slice(max(u0 - half, 0), min(u1 + half, f.depth_m.shape[1]))
         # (u - cx) with the crop's origin moved into cx: exact in float64, so the same points
-        p, c, _ = skin_points(bilateral_depth(f.depth_m[rows, cols], denoise), np.ascontiguousarray(color[rows, cols]),
+        p, c = skin_points(bilateral_depth(f.depth_m[rows, cols], denoise), np.ascontiguousarray(color[rows, cols]),
                               float(intrinsics.fx_px), float(intrinsics.fy_px), float(intrinsics.cx_px) - cols.start,
                               float(intrinsics.cy_px) - rows.start, np.ascontiguousarray(pose, np.float64),
                               np.asarray(scene.bed_shift_m, np.float64), box_min, box_max, *rule)

@@ -59,7 +59,7 @@ def skin_box(depth, color, min_red_chromaticity, min_red_minus_blue):
 @numba.njit(cache=True, nogil=True)
 def skin_points(depth, color, fx, fy, cx, cy, world_from_cam, bed_shift_m, box_min, box_max,
                 min_red_chromaticity, min_red_minus_blue):
-    """(points (n, 3) world m, colors (n, 3) uint8, valid pixel count) of one (H, W) float32
+    """(points (n, 3) world m, colors (n, 3) uint8) of one (H, W) float32
     depth image (m, 0 invalid) and its (H, W, 3) uint8 RGB: pixels with depth > 0 and skin
     color, back-projected with the pinhole (fx, fy, cx, cy), mapped by the (4, 4) float64
     world_from_cam, kept where world + bed_shift_m lies within [box_min, box_max] (3,) (bed
@@ -67,14 +67,13 @@ def skin_points(depth, color, fx, fy, cx, cy, world_from_cam, bed_shift_m, box_m
     h, w = depth.shape
     points = np.empty((h * w, 3))
     colors = np.empty((h * w, 3), np.uint8)
-    n, valid = 0, 0
+    n = 0
     M = world_from_cam
     for v in range(h):
         for u in range(w):
             z32 = depth[v, u]
             if not z32 > 0:
                 continue
-            valid += 1
             if not _skin_colored(color, v, u, min_red_chromaticity, min_red_minus_blue):
                 continue
             z = np.float64(z32)
@@ -89,7 +88,7 @@ def skin_points(depth, color, fx, fy, cx, cy, world_from_cam, bed_shift_m, box_m
             points[n, 0], points[n, 1], points[n, 2] = px, py, pz
             colors[n, 0], colors[n, 1], colors[n, 2] = color[v, u, 0], color[v, u, 1], color[v, u, 2]
             n += 1
-    return points[:n], colors[:n], valid
+    return points[:n], colors[:n]
 
 
 @numba.njit(cache=True, nogil=True)
