@@ -1,8 +1,11 @@
+import subprocess
+import sys
+
 import pytest
 from pydantic import ValidationError
 
 from twin.config import Scenario, ScenarioError, VizConfig, load_scenario, parse_scenario, scenario_to_toml
-from conftest import SCENES
+from conftest import ROOT, SCENES
 
 
 @pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
@@ -194,3 +197,13 @@ def test_the_viz_table_is_optional_and_checked(write_toml):
         load_scenario(write_toml("[viz]\nrate_hz = 0\n"))
     with pytest.raises(ScenarioError, match=r"unknown key 'viz.kinect_dept'; allowed here: jpeg_quality, kinect_color"):
         load_scenario(write_toml("[viz]\nkinect_dept = false\n"))
+
+
+def test_loading_a_scenario_leaves_scikit_learn_unimported():
+    # A scenario file is checked as it loads (the CLI's first step, before any run): that must not
+    # import scikit-learn (~1 s here), which only the Pl1 baseline and the surface pipeline's LLE use.
+    probe = ("import sys; from twin.config import load_scenario; load_scenario('scenes/regular.toml'); "
+             "print('sklearn' in sys.modules)")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                            check=True)
+    assert result.stdout.split() == ["False"]

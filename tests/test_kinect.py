@@ -385,6 +385,40 @@ def test_compiled_edges_band_and_incidence_match_numpy(phantom_rig, state):
 
 
 
+def test_compiled_read_back_and_valid_box_match_numpy(phantom_rig, state):
+    # tof_kernels.linear_depth against numpy's float32 expression it replaced (the flip, 0 where
+    # nothing is hit) bit for bit, on window depths of every kind (0, 1, and between), and
+    # valid_box against numpy's any() over rows and columns on a rendered frame, empty, one-pixel
+    # and border images.
+    from twin.sensors import tof_kernels
+
+    rng = np.random.default_rng(4)
+    window = rng.random((424, 512), dtype=np.float32)
+    window[rng.random(window.shape) < 0.3] = 1.0
+    window[:3] = 0.0
+    n, f = np.float32(0.1), np.float32(10.0)
+    flipped = window[::-1]
+    ref = (np.float32(2.0) * n * f) / (f + n - (flipped * np.float32(2.0) - np.float32(1.0)) * (f - n))
+    ref[flipped >= np.float32(1.0)] = 0.0
+    assert np.array_equal(tof_kernels.linear_depth(window, n, f), ref)
+
+    def box_numpy(depth, margin):
+        rows, cols = np.flatnonzero(depth.any(axis=1)), np.flatnonzero(depth.any(axis=0))
+        if len(rows) == 0:
+            return slice(0, 0), slice(0, 0)
+        return (slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, depth.shape[0])),
+                slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, depth.shape[1])))
+
+    clean, _ = phantom_rig.render(state, 0)
+    one = np.zeros((424, 512), np.float32)
+    one[7, 300] = 1.2
+    corners = np.zeros((424, 512), np.float32)
+    corners[0, 511] = corners[423, 0] = 0.9
+    for depth in (clean.depth_m, np.zeros((424, 512), np.float32), one, corners, one[:, ::-1]):
+        for margin in (0, 1, 4):
+            assert tof_noise.valid_box(depth, margin) == box_numpy(depth, margin)
+
+
 def test_compiled_shading_is_opencvs(phantom_rig, state):
     # The label pass's color (tof_kernels.shade) against the OpenCV formulation it replaced:
     # OpenCV's saturating multiply with scale 1/255 on all 256 x 256 (albedo, light) pairs, then

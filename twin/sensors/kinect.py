@@ -300,17 +300,12 @@ def _read_framebuffer(renderer, znear_m: np.float32, zfar_m: np.float32, scene, 
     w, h = renderer._main_fb_dims
     GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, renderer._main_fb_ms)   # single-sampled: readable
     seg = bool(flags & pyrender.RenderFlags.SEG)
-    fmt, channels = (GL.GL_RED, 1) if seg else (GL.GL_RGB, 3)
-    GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-    color = np.frombuffer(GL.glReadPixels(0, 0, w, h, fmt, GL.GL_UNSIGNED_BYTE), np.uint8)
-    color = color.reshape(h, w, channels)[::-1]
-    buf = np.frombuffer(GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT), np.float32)
-    buf = buf.reshape(h, w)[::-1]
-    n, f = znear_m, zfar_m
-    ndc = buf * np.float32(2.0) - np.float32(1.0)
-    depth = (np.float32(2.0) * n * f) / (f + n - ndc * (f - n))
-    depth[buf >= np.float32(1.0)] = 0.0
-    return np.ascontiguousarray(color[..., 0] if seg else color), depth
+    # RGBA is the framebuffer's own layout: llvmpipe copies it (0.1 ms) where GL_RED or GL_RGB
+    # go through a conversion (0.4 ms)
+    rgba = np.frombuffer(GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE), np.uint8).reshape(h, w, 4)
+    buf = np.frombuffer(GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT), np.float32).reshape(h, w)
+    color = np.ascontiguousarray(rgba[::-1, :, 0] if seg else rgba[::-1, :, :3])
+    return color, tof_kernels.linear_depth(buf, znear_m, zfar_m)
 
 
 class _Renderer:

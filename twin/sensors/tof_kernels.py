@@ -23,6 +23,51 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @numba.njit(**_JIT)
+def linear_depth(window_depth, znear, zfar):
+    """(H, W) float32 linear z-depth, m, of an OpenGL depth read-back (window depth d in [0, 1],
+    GL's first row at the bottom: flipped), 2 n f / (f + n - (2 d - 1)(f - n)) in float32, 0
+    where d >= 1 (nothing hit). The mask multiplies (x 1 or x 0: exact for a finite positive
+    depth) so that the loop vectorizes: 0.25 ms a frame, where numpy's seven passes took 0.5."""
+    h, w = window_depth.shape
+    depth = np.empty((h, w), np.float32)
+    two_nf = np.float32(2.0) * znear * zfar
+    f_plus_n, f_minus_n = zfar + znear, zfar - znear
+    one, two = np.float32(1.0), np.float32(2.0)
+    for i in range(h):
+        src = window_depth[h - 1 - i]
+        dst = depth[i]
+        for j in range(w):
+            d = src[j]
+            dst[j] = two_nf / (f_plus_n - (d * two - one) * f_minus_n) * np.float32(d < one)
+    return depth
+
+
+@numba.njit(**_JIT)
+def valid_extent(depth):
+    """(first row, last row + 1, first column, last column + 1) of the pixels with depth > 0,
+    (0, 0, 0, 0) when none (twin.sensors.tof_noise.valid_box)."""
+    h, w = depth.shape
+    r0, r1, c0, c1 = h, -1, w, -1
+    for i in range(h):
+        row = depth[i]
+        count = 0
+        for j in range(w):  # a count vectorizes; a scan that stops at the first return does not
+            count += row[j] > 0
+        if count == 0:
+            continue
+        first, last = 0, w - 1
+        while not row[first] > 0:
+            first += 1
+        while not row[last] > 0:
+            last -= 1
+        r0, r1 = min(r0, i), i
+        c0, c1 = min(c0, first), max(c1, last)
+    if r1 < 0:
+        return 0, 0, 0, 0
+    return r0, r1 + 1, c0, c1 + 1
+
+
+@numba.njit(**_JIT)
 def depth_gradients(z):
     """(dz/du, dz/dv) float32 of a float32 depth image (twin.sensors.tof_noise.depth_gradients)."""
     h, w = z.shape

@@ -54,8 +54,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import scipy.sparse
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.linear_model import Lasso
 
 from twin.tracking.backproject import XrayViews, triangulate
 from twin.tracking.failure import LossParams, TemplateProbe, inside_detector, jumped, ray_gap_px
@@ -420,6 +418,9 @@ class L1ParticleFilter:
     def _solve(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Target-template coefficients a_T (N, n_templates) and residuals ||y - T a_T|| (N,)
         of candidates y (N, d): the non-negative l1 problem by Lasso(positive=True)."""
+        from sklearn.exceptions import ConvergenceWarning  # here: scikit-learn takes ~1 s to import, and
+        from sklearn.linear_model import Lasso             # a scenario's config imports this module
+
         B, T = self._dictionary()
         d = B.shape[0]
         lasso = Lasso(alpha=self.params.lam / (2 * d), positive=True, fit_intercept=False, max_iter=1000, tol=1e-4)
