@@ -162,3 +162,19 @@ def test_bad_meshes_are_clear_errors(ellipsoid):
         voxelize_mesh(v, f, method="octomap")
     with pytest.raises(SurfaceInputError, match="different sizes"):
         template_box([voxelize_mesh(v, f), voxelize_mesh(v, f, voxel_m=0.004)])
+
+
+def test_a_pickled_grid_packs_its_bits_and_comes_back_equal():
+    # A run's grids come back from the front end's process pickled (twin.run.consumer_process):
+    # the occupancy goes as packed bits (1 byte per 8 voxels, plus the pickle's few hundred bytes),
+    # and returns equal, bool, with the same lattice place and voxel edge.
+    import pickle
+
+    rng = np.random.default_rng(0)
+    occupancy = rng.random((67, 107, 50)) < 0.4
+    grid = VoxelGrid(index_min=np.array([-3, 5, 2]), occupancy=occupancy[:, ::-1], voxel_m=0.004)
+    blob = pickle.dumps(grid, protocol=pickle.HIGHEST_PROTOCOL)
+    assert len(blob) < occupancy.size / 8 + 1000
+    back = pickle.loads(blob)
+    assert back.occupancy.dtype == bool and np.array_equal(back.occupancy, grid.occupancy)
+    assert np.array_equal(back.index_min, grid.index_min) and back.voxel_m == grid.voxel_m

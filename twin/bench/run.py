@@ -45,6 +45,7 @@ def _imports_s() -> float:
     import twin.surface.pipeline  # noqa: F401
     import twin.tracking  # noqa: F401
     import twin.viz  # noqa: F401
+    import sklearn.decomposition  # noqa: F401 - the surface pipeline's PCA (imported where it runs)
     return time.perf_counter() - started
 
 

@@ -253,6 +253,7 @@ class SurfacePipeline:
         from twin.surface.pipeline import estimate_tumor
         from twin.surface.voxel import SurfaceInputError
 
+        import sklearn.decomposition  # noqa: F401 - stage 10's PCA (~1 s to import), while the front end's process ends
         front = self.front
         if not front.grids:
             reason = front.failed[0][1] if front.failed else "no Kinect frame set was complete"

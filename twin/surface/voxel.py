@@ -72,6 +72,22 @@ class VoxelGrid:
         object.__setattr__(self, "index_min", index_min.astype(np.int64))
         object.__setattr__(self, "occupancy", occ)
 
+    def __getstate__(self) -> dict:
+        """Pickled with the occupancy's bits packed, 8 to a byte: a default run's 600 grids come
+        back from the front end's process (twin.run.consumer_process) as 27 MB, not 220."""
+        state = dict(self.__dict__)
+        occupancy = state.pop("occupancy")
+        state["occupancy_bits"] = np.packbits(occupancy, axis=None), occupancy.shape
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        if "occupancy_bits" in state:  # (a grid pickled before the bits were packed has its array)
+            bits, shape = state.pop("occupancy_bits")
+            state["occupancy"] = np.unpackbits(bits, count=int(np.prod(shape))).view(bool).reshape(shape)
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+
     @property
     def shape(self) -> tuple[int, int, int]:
         return self.occupancy.shape
