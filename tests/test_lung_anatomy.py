@@ -169,24 +169,6 @@ def test_lung_mass_is_conserved_cell_by_cell(cycle):
         assert np.abs(cells.density_ratio - 1.0).max() > 0.03
 
 
-def test_the_parenchyma_is_built_once_when_two_threads_ask_at_once():
-    # A parallel run builds the cells on a warm-up thread while the X-ray lane may ask for them
-    # (twin.run.sensors.XraySampler.warm_up): both get the one build (~1 s, so two unguarded
-    # callers would both see none and build two), equal to a build on the caller's own thread.
-    from concurrent.futures import ThreadPoolExecutor
-
-    scenario = parse_scenario({"scenario": {"duration_s": 1.0}})
-    fresh = Phantom(scenario, np.random.default_rng(0))
-    with ThreadPoolExecutor(2) as pool:
-        first, second = [job.result() for job in [pool.submit(lambda: fresh.parenchyma) for _ in range(2)]]
-    assert first is second
-    alone = Phantom(scenario, np.random.default_rng(0)).parenchyma
-    for lung in LUNGS:
-        a, b = first.cells[lung], alone.cells[lung]
-        for name in ("tet", "vertex_tet", "vertex_weights", "faces", "face_inner", "face_outer", "volume_rest_m3"):
-            assert np.array_equal(getattr(a, name), getattr(b, name)), (lung, name)
-
-
 def _pixel_rays(view, pixels):
     """Source (3,) and unit directions (K, 3) through pixel centers (row, col), from P alone."""
     uv1 = np.c_[pixels[:, 1] + 0.5, pixels[:, 0] + 0.5, np.ones(len(pixels))]

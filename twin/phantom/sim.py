@@ -29,7 +29,6 @@ rotation by quaternion slerp), so every sensor gets the state at its own timesta
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, replace
 
@@ -210,7 +209,6 @@ class Phantom:
         self._embeddings: dict[str, Embedding] = {n: embed(self.tet, p) for n, p in zip(self._organ_names, organ_points)}
         self._marker_embedding: Embedding = embed(self.tet, markers_bed)
         self._parenchyma: Parenchyma | None = None
-        self._parenchyma_lock = threading.Lock()  # built once, also when two threads ask at once
         self.skin_region = skin_regions(torso, self.anatomy.organs["skin"])
 
         duration = scenario.scenario.duration_s
@@ -244,13 +242,7 @@ class Phantom:
 
     @property
     def parenchyma(self) -> Parenchyma:
-        """The lungs cut into cells per tet (built on first use: manifold3d cuts, ~1 s; from the rest
-        geometry alone, so any thread may build it: a parallel run's X-ray sampler does during
-        the set-up, `XraySampler.warm_up`)."""
-        with self._parenchyma_lock:
-            return self._build_parenchyma()
-
-    def _build_parenchyma(self) -> Parenchyma:
+        """The lungs cut into cells per tet (built on first use: manifold3d cuts, ~1 s)."""
         if self._parenchyma is None:
             tet_index = {tuple(sorted(t)): k for k, t in enumerate(self.tet.tets.tolist())}
 

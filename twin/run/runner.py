@@ -231,9 +231,6 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
         stores.append(ChunkedWriter(path, chunk_bytes))
         return stores[-1]
 
-    # a sampler's `warm_up` (work its first frame would do) runs beside the rest of the set-up
-    warming = futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-warm-up") if parallel else None
-    warm: list[futures.Future] = []
     try:
         if parallel:  # what takes long to start (a process and its imports) starts beside the phantom's build
             for pipeline in pipelines:
@@ -253,8 +250,6 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
                         phantom, sensor_rngs[entry.stream], recorder,
                         keep_frames=keep_kinect_frames or obs_dir is not None,
                         store=store(obs_dir / f"{entry.table}.zarr" if obs_dir is not None else None))
-                if warming is not None and hasattr(sim.sensors[entry.table], "warm_up"):
-                    warm.append(warming.submit(sim.sensors[entry.table].warm_up))
         extra: list = []
         for pipeline in sim.pipelines:
             with stage(f"setup.{pipeline.name}"):
@@ -271,8 +266,6 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
         try:
             sample(phantom, [sim.gt, *sim.sensors.values(), *extra, *keepers], meta.name if progress else None,
                    parallel=parallel)
-            for job in warm:  # done by now (the first frames waited for it); its error, if its own
-                job.result()
             for pipeline in sim.pipelines:
                 if pipeline.causal:
                     pipeline.finish()
@@ -290,8 +283,6 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
         hold_pipelines = False   # a failed simulation leaves no pipeline's process behind
         raise
     finally:
-        if warming is not None:
-            warming.shutdown(wait=True)
         if not hold_pipelines:
             _close_pipelines(pipelines)
         for writer in stores:

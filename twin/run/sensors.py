@@ -232,16 +232,6 @@ class XraySampler:
         self.truth_center_m: list[np.ndarray] = []
         """The true 3D tumor center at each pair (for scoring; obs/xray.npz `gt_center_m`)."""
         self._rng, self._recorder = rng, recorder
-        self._phantom = phantom
-
-    def warm_up(self) -> None:
-        """Build what the first pair needs and the later ones reuse: the lungs' cells per tet
-        (Phantom.parenchyma, ~1 s, with lung_density = "per_tet"). A parallel run calls this on
-        a thread while the rest of its set-up runs (twin.run.runner), so the X-ray lane does not
-        start a second behind; the cells depend on the rest geometry only, not on when or where
-        they are built."""
-        if self.pair.cfg.lung_density == "per_tet":
-            self._phantom.parenchyma  # noqa: B018 - built and kept by the phantom
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {**self.log.arrays(), "gt_center_m": np.array(self.truth_center_m).reshape(-1, 3)}
