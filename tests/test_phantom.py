@@ -404,3 +404,28 @@ def test_embedding_apply_is_numpys_einsum_bit_for_bit():
     assert np.array_equal(embedding.apply(nodes), expected)
     assert np.array_equal(embedding.apply(nodes.astype(np.float32)),
                           np.einsum("pk,pkj->pj", embedding.weights, nodes.astype(np.float32)[embedding.tet_nodes]))
+
+
+def test_embedding_finds_each_points_tet_and_reproduces_the_point():
+    # twin.phantom.tetmesh.embed on a box's tets: each point's tet is one of its cube's five and
+    # holds it (barycentric weights >= 0 up to rounding, summing to 1), and the weights give the
+    # point back from the tet's corners (to rounding: 1e-13 m at 0.1 m). Any other of the five
+    # tets has a weight below -1e-12 for a point inside the cube but not on a shared face.
+    from twin.phantom.tetmesh import build_tetmesh, embed
+
+    bounds = np.array([[-0.1, -0.1, 0.0], [0.1, 0.1, 0.1]])
+    mesh = build_tetmesh(lambda p: np.all(np.abs(p[:, :2]) <= 0.1, axis=1) & (p[:, 2] <= 0.1), bounds, 0.05,
+                         np.zeros((0, 3)))
+    rng = np.random.default_rng(5)
+    points = rng.uniform(bounds[0] + 1e-4, bounds[1] - 1e-4, (2000, 3))
+    points[:10] = mesh.nodes_m[rng.integers(0, len(mesh.nodes_m), 10)].clip(bounds[0] + 1e-4, bounds[1] - 1e-4)
+    e = embed(mesh, points)
+    assert e.tet_nodes.shape == (2000, 4) and e.tet_nodes.dtype == np.int64
+    assert e.weights.min() >= -1e-12 and np.allclose(e.weights.sum(axis=1), 1.0, atol=1e-12)
+    back = np.einsum("nk,nkd->nd", e.weights, mesh.nodes_m[e.tet_nodes])
+    assert np.abs(back - points).max() < 1e-13
+    cells = np.floor((points - mesh.origin_m) / mesh.spacing_m).astype(int)
+    for n in range(0, 2000, 97):  # the tet is among its cube's five
+        five = mesh.tets[mesh.tet_of_cell[tuple(cells[n])]]
+        assert any(sorted(t) == sorted(e.tet_nodes[n]) for t in five.tolist())
+    assert embed(mesh, np.zeros((0, 3))).weights.shape == (0, 4)

@@ -110,19 +110,20 @@ def build_tetmesh(contains, bounds_m: np.ndarray, spacing_m: float, carry_points
 
 
 def embed(mesh: TetMesh, points_m: np.ndarray) -> Embedding:
-    """Barycentric coordinates of each point in the tet of its cube that contains it."""
+    """Barycentric coordinates of each point in the tet of its cube that contains it (of its
+    cube's five, the one where the point is most inside). All points at once: one batched solve
+    of 5 systems a point (each solved alone, so the same coordinates as one cube at a time)."""
+    points_m = np.asarray(points_m, float)
+    if len(points_m) == 0:
+        return Embedding(tet_nodes=np.empty((0, 4), np.int64), weights=np.empty((0, 4)))
     cells = _cells_of(points_m, mesh.origin_m, mesh.spacing_m, mesh.shape)
-    tet_nodes = np.empty((len(points_m), 4), dtype=np.int64)
-    weights = np.empty((len(points_m), 4))
-    for cell in np.unique(cells, axis=0):
-        members = np.flatnonzero((cells == cell).all(axis=1))
-        candidates = mesh.tets[mesh.tet_of_cell[tuple(cell)]]
-        v = mesh.nodes_m[candidates]  # (5, 4, 3)
-        T = np.transpose(v[:, 1:] - v[:, :1], (0, 2, 1))  # (5, 3, 3)
-        rel = points_m[members][None] - v[:, None, 0]  # (5, m, 3)
-        lam = np.linalg.solve(T[:, None], rel[..., None])[..., 0]  # (5, m, 3)
-        bary = np.concatenate([1.0 - lam.sum(-1, keepdims=True), lam], -1)  # (5, m, 4)
-        best = np.argmax(bary.min(-1), axis=0)  # the tet where the point is most inside
-        tet_nodes[members] = candidates[best]
-        weights[members] = bary[best, np.arange(len(members))]
-    return Embedding(tet_nodes=tet_nodes, weights=weights)
+    unique, inverse = np.unique(cells, axis=0, return_inverse=True)
+    cell_tets = np.array([mesh.tet_of_cell[tuple(cell)] for cell in unique.tolist()])  # (U, 5)
+    candidates = mesh.tets[cell_tets[inverse.ravel()]]  # (N, 5, 4)
+    v = mesh.nodes_m[candidates]  # (N, 5, 4, 3)
+    T = np.swapaxes(v[:, :, 1:] - v[:, :, :1], -1, -2)  # (N, 5, 3, 3)
+    lam = np.linalg.solve(T, (points_m[:, None] - v[:, :, 0])[..., None])[..., 0]  # (N, 5, 3)
+    bary = np.concatenate([1.0 - lam.sum(-1, keepdims=True), lam], -1)  # (N, 5, 4)
+    best = np.argmax(bary.min(-1), axis=1)
+    rows = np.arange(len(points_m))
+    return Embedding(tet_nodes=candidates[rows, best].astype(np.int64), weights=bary[rows, best])
