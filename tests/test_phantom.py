@@ -369,6 +369,37 @@ def test_anatomy_is_kept_on_disk_for_later_processes(monkeypatch, tmp_path):
     assert len(list((tmp_path / "anatomy").glob("*.pickle"))) == 2 and not kept[0].exists()
 
 
+def test_the_drive_calibration_is_kept_on_disk_for_later_processes(monkeypatch, tmp_path):
+    """A phantom's drive calibration (360 mj_steps) is written to the cache folder and loaded by a
+    later build (here with the calibration broken) with the same field and the same states bit for
+    bit; a phantom that differs in anything the calibration reads (the drive's rate here) is
+    calibrated again, and with the cache off nothing is kept."""
+    from twin.phantom import anatomy, sim
+
+    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, str(tmp_path))
+    scenario = parse_scenario({"scenario": {"duration_s": 1.0}, "phantom": {"resolution": "coarse", "lung_trees": False}})
+    first = Phantom(scenario, np.random.default_rng(3))
+    assert len(list((tmp_path / "calibration").glob("*.pickle"))) == 1
+    real = sim.Phantom._calibrate
+    monkeypatch.setattr(sim.Phantom, "_calibrate", lambda *a: pytest.fail("calibrated instead of loaded"))
+    again = Phantom(scenario, np.random.default_rng(3))
+    for name in ("per_abdomen_m", "per_chest_m"):
+        assert np.array_equal(getattr(again.field.target, name), getattr(first.field.target, name))
+    assert (again.field.abdomen_rise_m, again.field.chest_rise_m) == (first.field.abdomen_rise_m, first.field.chest_rise_m)
+    for t in (0.3, 0.7):
+        a, b = first.state_at(t), again.state_at(t)
+        assert np.array_equal(a.skin.vertices_m, b.skin.vertices_m) and np.array_equal(a.tumor_center_m, b.tumor_center_m)
+
+    calls = []
+    monkeypatch.setattr(sim.Phantom, "_calibrate", lambda self, field: calls.append(1) or real(self, field))
+    other = scenario.model_copy(update={"phantom": scenario.phantom.model_copy(update={"drive_hz": scenario.phantom.drive_hz * 0.9})})
+    Phantom(other, np.random.default_rng(3))
+    assert calls == [1] and len(list((tmp_path / "calibration").glob("*.pickle"))) == 2
+    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, "off")
+    Phantom(scenario, np.random.default_rng(3))
+    assert calls == [1, 1] and len(list((tmp_path / "calibration").glob("*.pickle"))) == 2
+
+
 def test_slerp_matrix_is_scipys_slerp():
     # The phantom's tumor rotation between two physics steps: scipy's Slerp is the independent
     # reference (rotation vector of the relative rotation, scaled). Pairs from nearly equal

@@ -22,11 +22,7 @@ inside the skin, except the tumor, which lies inside its lung (tests check all o
 from __future__ import annotations
 
 import functools
-import hashlib
-import importlib.metadata
 import json
-import os
-import pickle
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, replace
@@ -36,6 +32,7 @@ import numpy as np
 import trimesh
 
 from twin.config import PhantomConfig, ScenarioError, TumorConfig
+from twin.phantom import kept
 from twin.phantom.state import Mesh
 
 SUPERELLIPSE_P = 2.6
@@ -721,9 +718,9 @@ ANATOMY_CACHE_SIZE = 8
 _BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
 _BUILD_LOCK = threading.RLock()   # re-entered: an anatomy with trees builds on the one without
 
-CACHE_DIR_ENV = "TWIN_CACHE_DIR"
-"""Environment variable: the folder where built anatomies are kept between processes (default
-$XDG_CACHE_HOME/twin, else ~/.cache/twin); "off" keeps none."""
+CACHE_DIR_ENV = kept.CACHE_DIR_ENV
+"""Environment variable: the folder where built anatomies are kept between processes
+(twin.phantom.kept; default $XDG_CACHE_HOME/twin, else ~/.cache/twin); "off" keeps none."""
 
 ANATOMIES_KEPT = 200
 """Anatomies kept on disk (1-2 MB each); beyond it the least recently used go."""
@@ -732,64 +729,14 @@ _CODE = ("anatomy.py", "lung_trees.py", "state.py")
 _LIBRARIES = ("numpy", "scipy", "trimesh", "manifold3d", "numba")
 """What a build is, besides its configs and rng state: these modules' source and these versions."""
 
-
-def anatomy_cache_dir() -> Path | None:
-    """The folder of the anatomies kept between processes, or None (CACHE_DIR_ENV = "off")."""
-    value = os.environ.get(CACHE_DIR_ENV, "")
-    if value == "off":
-        return None
-    if value:
-        return Path(value)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "twin"
+anatomy_cache_dir = kept.cache_dir
+"""The folder of the anatomies kept between processes, or None (CACHE_DIR_ENV = "off")."""
 
 
 @functools.cache
 def _code_digest() -> bytes:
-    """sha256 of the anatomy code's source and the libraries' versions (read once a process)."""
-    digest = hashlib.sha256()
-    for name in _CODE:
-        digest.update((Path(__file__).parent / name).read_bytes())
-    for library in _LIBRARIES:
-        digest.update(f"{library} {importlib.metadata.version(library)}".encode())
-    return digest.digest()
-
-
-def _kept_path(key: str) -> Path | None:
-    folder = anatomy_cache_dir()
-    if folder is None:
-        return None
-    return folder / "anatomy" / f"{hashlib.sha256(_code_digest() + key.encode()).hexdigest()}.pickle"
-
-
-def _load_kept(path: Path | None) -> tuple[Anatomy, dict] | None:
-    """The kept (anatomy, rng state after it), or None: missing, or unreadable (rebuilt)."""
-    if path is None or not path.is_file():
-        return None
-    try:
-        with path.open("rb") as file:
-            kept = pickle.load(file)
-        os.utime(path)  # recently used
-        return kept
-    except Exception:  # noqa: BLE001 - a truncated or foreign file is rebuilt, never trusted
-        return None
-
-
-def _keep(path: Path | None, built: tuple[Anatomy, dict]) -> None:
-    """Write the build for later processes (a temporary name, then renamed: a reader never sees half
-    a file); a folder that cannot be written keeps nothing."""
-    if path is None:
-        return
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.partial")
-        with partial.open("wb") as file:
-            pickle.dump(built, file, protocol=pickle.HIGHEST_PROTOCOL)
-        partial.replace(path)
-        kept = sorted(path.parent.glob("*.pickle"), key=lambda p: p.stat().st_mtime)
-        for old in kept[:max(len(kept) - ANATOMIES_KEPT, 0)]:
-            old.unlink(missing_ok=True)
-    except OSError:  # also a file another process removed first
-        pass
+    """The anatomy code's digest (read once a process)."""
+    return kept.code_digest([Path(__file__).parent / name for name in _CODE], _LIBRARIES)
 
 
 def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
@@ -808,17 +755,17 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
                      sort_keys=True, default=str)
     with _BUILD_LOCK:  # one build at a time: threads asking for the same anatomy wait for it
         if key not in _BUILT:
-            path = _kept_path(key)
-            kept = _load_kept(path)
-            if kept is None:
-                kept = _build_anatomy(phantom, tumor, rng), rng.bit_generator.state
-                _keep(path, kept)
-            anatomy = kept[0]
+            path = kept.kept_path("anatomy", _code_digest(), key)
+            built = kept.load_kept(path)
+            if built is None:
+                built = _build_anatomy(phantom, tumor, rng), rng.bit_generator.state
+                kept.keep(path, built, ANATOMIES_KEPT)
+            anatomy = built[0]
             for mesh in (*anatomy.organs.values(), anatomy.tumor_body):
                 mesh.vertices_m.flags.writeable = False
                 mesh.faces.flags.writeable = False
             anatomy.tumor_center_m.flags.writeable = False
-            _BUILT[key] = kept
+            _BUILT[key] = built
             while len(_BUILT) > ANATOMY_CACHE_SIZE:
                 _BUILT.popitem(last=False)
         anatomy, after = _BUILT[key]

@@ -29,8 +29,11 @@ rotation by quaternion slerp), so every sensor gets the state at its own timesta
 
 from __future__ import annotations
 
+import functools
+import hashlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -40,6 +43,7 @@ from twin.breathing import Breathing, make_breathing, read_log, read_trace
 from twin.config import LogBreathing, LujanBreathing, Scenario, TraceBreathing
 from twin.geometry import slerp_matrix
 from twin.groundtruth import SKIN_REGION_ABDOMEN, SKIN_REGION_CHEST
+from twin.phantom import kept
 from twin.phantom.anatomy import Anatomy, Torso, build_anatomy
 from twin.phantom.drivers import (REGIONS, UPPER_CHEST_REGIONS, cardiac_beat, has_tumor_deviation, has_wall_lag,
                                   lag_series, region_gains, tumor_deviation, voigt_lagged)
@@ -56,6 +60,11 @@ TUMOR_ANCHOR_NODES = 8
 CALIBRATION_STEPS = 60
 """Steps for a held mode to settle (at the default drive the tissue settles in about 30)."""
 CALIBRATION_ROUNDS = 3
+CALIBRATIONS_KEPT = 200
+"""Drive calibrations kept on disk (twin.phantom.kept; a few hundred bytes each)."""
+_CALIBRATION_CODE = ("sim.py", "motion.py", "tetmesh.py")
+_CALIBRATION_LIBRARIES = ("mujoco", "numpy")
+"""What a calibration is, besides its inputs: these modules' source and these versions."""
 DRIVE_STABLE_W_DT = 2.0 * (np.sqrt(2.0) - 1.0)
 """Largest w dt at which the explicit critically damped drive is stable (see Phantom._check)."""
 CARDIAC_ROUNDS = 2
@@ -232,7 +241,7 @@ class Phantom:
         self.data = mujoco.MjData(self.model)
         self._bind(free)
         self._desired_target = self.field.target  # the asked tumor motion; _calibrate returns the commanded one
-        self.field = self._calibrate(self.field)
+        self.field = self._calibrated(self.field)
         self._phi_a, self._phi_c = self.field.at(self.tet.nodes_m)
         steps = np.arange(int(np.ceil(duration / ph.timestep_s)) + 2) * ph.timestep_s
         self._drive_table = self._drive_at(steps)
@@ -274,6 +283,36 @@ class Phantom:
         snap = self._snapshot()
         skin = self._skin_embedding.apply(snap.nodes_m) - self.anatomy.organs["skin"].vertices_m
         return snap.tumor_pos_m - self.anatomy.tumor_center_m, skin
+
+    def _calibrated(self, field: RespiratoryField) -> RespiratoryField:
+        """`_calibrate(field)`, kept on disk for later processes (twin.phantom.kept: 1.1 s of a
+        default phantom's 1.8 s build, 360 `mj_step`s) under a key of all that it reads: the
+        MuJoCo model, the nodes and the drive's gains, the skin and its embedding and regions,
+        the torso and tumor center, the field's amplitudes and the asked rises."""
+        path = kept.kept_path("calibration", _calibration_digest(), self._calibration_key(field))
+        found = kept.load_kept(path)
+        if found is None:
+            done = self._calibrate(field)
+            found = done.target.per_abdomen_m, done.target.per_chest_m, done.abdomen_rise_m, done.chest_rise_m
+            kept.keep(path, found, CALIBRATIONS_KEPT)
+        per_abdomen_m, per_chest_m, abdomen_rise_m, chest_rise_m = found
+        return replace(field, target=replace(field.target, per_abdomen_m=per_abdomen_m, per_chest_m=per_chest_m),
+                       abdomen_rise_m=abdomen_rise_m, chest_rise_m=chest_rise_m)
+
+    def _calibration_key(self, field: RespiratoryField) -> str:
+        """sha256 of `_calibrate`'s inputs (arrays by dtype, shape and bytes; numbers by exact repr)."""
+        digest = hashlib.sha256(self.mjcf.encode())
+        skin = self.anatomy.organs["skin"].vertices_m
+        for array in (self.tet.nodes_m, self._free, self._free_dofs, self._dof_mass, skin, self.skin_region,
+                      self._skin_embedding.tet_nodes, self._skin_embedding.weights, self.anatomy.tumor_center_m,
+                      field.target.per_abdomen_m, field.target.per_chest_m):
+            array = np.ascontiguousarray(array)
+            digest.update(repr((array.dtype.str, array.shape)).encode())
+            digest.update(array.tobytes())
+        digest.update(repr((self.anatomy.torso, field.target.loop_b_m, field.diaphragm_m, field.abdomen_rise_m,
+                            field.chest_rise_m, self._abdomen_rise_m, self._chest_rise_m, self._kp, self._kd,
+                            self._tumor_qpos, CALIBRATION_STEPS, CALIBRATION_ROUNDS)).encode())
+        return digest.hexdigest()
 
     def _calibrate(self, field: RespiratoryField) -> RespiratoryField:
         """Pre-compensate the drive for the elastic resistance of the tissue.
@@ -494,6 +533,12 @@ class Phantom:
         """The couch top, world frame."""
         mesh = bed_mesh(self.anatomy.torso)
         return Mesh(mesh.vertices_m - self.bed_shift_m, mesh.faces)
+
+
+@functools.cache
+def _calibration_digest() -> bytes:
+    """The calibration code's digest (read once a process)."""
+    return kept.code_digest([Path(__file__).parent / name for name in _CALIBRATION_CODE], _CALIBRATION_LIBRARIES)
 
 
 def _rescale(commanded: float, desired: float, realized: float) -> float:
