@@ -314,8 +314,8 @@ class _Renderer:
     Two changes to pyrender's offscreen path, local to this renderer's GL context: its
     multisampled framebuffer is re-allocated with one sample (depth is then the depth at
     the pixel center in every pass, and the pass is about twice as fast on the CPU), and
-    the read-back linearizes depth with plain array arithmetic and reads only the channel
-    a pass needs. Dynamic meshes get their vertex buffer rewritten in place. Both rely on
+    the read-back takes the framebuffer's RGBA bytes and linearizes depth in one compiled
+    pass (tof_kernels.linear_depth). Dynamic meshes get their vertex buffer rewritten in place. Both rely on
     pyrender internals (pyrender-maintained 1.0); tests/test_kinect.py checks the depth of
     a plane against its analytic depth, which any change there would break.
     """

@@ -74,7 +74,7 @@ class VoxelGrid:
 
     def __getstate__(self) -> dict:
         """Pickled with the occupancy's bits packed, 8 to a byte: a default run's 600 grids come
-        back from the front end's process (twin.run.consumer_process) as 27 MB, not 220."""
+        back from the front end's process (twin.run.consumer_process) pickled in 32 MB, not 224."""
         state = dict(self.__dict__)
         occupancy = state.pop("occupancy")
         state["occupancy_bits"] = np.packbits(occupancy, axis=None), occupancy.shape
