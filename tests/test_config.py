@@ -201,7 +201,7 @@ def test_the_viz_table_is_optional_and_checked(write_toml):
 
 def test_loading_a_scenario_leaves_scikit_learn_unimported():
     # A scenario file is checked as it loads (the CLI's first step, before any run): that must not
-    # import scikit-learn (~1 s here), which only the Pl1 baseline and the surface pipeline's LLE use.
+    # import scikit-learn (~1 s here), which only the Pl1 baseline, the surface PCA and the hybrid models use.
     probe = ("import sys; from twin.config import load_scenario; load_scenario('scenes/regular.toml'); "
              "print('sklearn' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120,

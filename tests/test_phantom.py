@@ -317,10 +317,10 @@ def test_anatomy_with_trees_builds_on_the_one_without(monkeypatch):
     a run's motion check and its phantom ask for both) plus the trees, placed before the tumor,
     and both leave the rng in the same state (the trees draw nothing). Built here, not loaded:
     nothing in the process or on disk."""
-    from twin.phantom import anatomy
+    from twin.phantom import anatomy, kept
 
     monkeypatch.setattr(anatomy, "_BUILT", OrderedDict())
-    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, "off")
+    monkeypatch.setenv(kept.CACHE_DIR_ENV, "off")
     bare_rng, full_rng = np.random.default_rng(0), np.random.default_rng(0)
     bare = build_anatomy(PhantomConfig(lung_trees=False), TumorConfig(), bare_rng)
     full = build_anatomy(PhantomConfig(), TumorConfig(), full_rng)
@@ -334,10 +334,10 @@ def test_anatomy_is_kept_on_disk_for_later_processes(monkeypatch, tmp_path):
     """A build is written to the cache folder and loaded by a later process (here: the same one
     with its in-memory cache emptied and the builder broken) with the same meshes and rng state;
     an unreadable file is rebuilt, and another config is another file."""
-    from twin.phantom import anatomy
+    from twin.phantom import anatomy, kept
 
     cfg, tumor = PhantomConfig(resolution="coarse", lung_trees=False), TumorConfig(shape="polytope")
-    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, str(tmp_path))
+    monkeypatch.setenv(kept.CACHE_DIR_ENV, str(tmp_path))
     monkeypatch.setattr(anatomy, "_BUILT", OrderedDict())
     built_rng = np.random.default_rng(11)
     built = build_anatomy(cfg, tumor, built_rng)
@@ -374,9 +374,9 @@ def test_the_drive_calibration_is_kept_on_disk_for_later_processes(monkeypatch, 
     later build (here with the calibration broken) with the same field and the same states bit for
     bit; a phantom that differs in anything the calibration reads (the drive's rate here) is
     calibrated again, and with the cache off nothing is kept."""
-    from twin.phantom import anatomy, sim
+    from twin.phantom import kept, sim
 
-    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, str(tmp_path))
+    monkeypatch.setenv(kept.CACHE_DIR_ENV, str(tmp_path))
     scenario = parse_scenario({"scenario": {"duration_s": 1.0}, "phantom": {"resolution": "coarse", "lung_trees": False}})
     first = Phantom(scenario, np.random.default_rng(3))
     assert len(list((tmp_path / "calibration").glob("*.pickle"))) == 1
@@ -395,7 +395,7 @@ def test_the_drive_calibration_is_kept_on_disk_for_later_processes(monkeypatch, 
     other = scenario.model_copy(update={"phantom": scenario.phantom.model_copy(update={"drive_hz": scenario.phantom.drive_hz * 0.9})})
     Phantom(other, np.random.default_rng(3))
     assert calls == [1] and len(list((tmp_path / "calibration").glob("*.pickle"))) == 2
-    monkeypatch.setenv(anatomy.CACHE_DIR_ENV, "off")
+    monkeypatch.setenv(kept.CACHE_DIR_ENV, "off")
     Phantom(scenario, np.random.default_rng(3))
     assert calls == [1, 1] and len(list((tmp_path / "calibration").glob("*.pickle"))) == 2
 

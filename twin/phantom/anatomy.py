@@ -718,20 +718,12 @@ ANATOMY_CACHE_SIZE = 8
 _BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
 _BUILD_LOCK = threading.RLock()   # re-entered: an anatomy with trees builds on the one without
 
-CACHE_DIR_ENV = kept.CACHE_DIR_ENV
-"""Environment variable: the folder where built anatomies are kept between processes
-(twin.phantom.kept; default $XDG_CACHE_HOME/twin, else ~/.cache/twin); "off" keeps none."""
-
 ANATOMIES_KEPT = 200
 """Anatomies kept on disk (1-2 MB each); beyond it the least recently used go."""
 
 _CODE = ("anatomy.py", "lung_trees.py", "state.py")
 _LIBRARIES = ("numpy", "scipy", "trimesh", "manifold3d", "numba")
 """What a build is, besides its configs and rng state: these modules' source and these versions."""
-
-anatomy_cache_dir = kept.cache_dir
-"""The folder of the anatomies kept between processes, or None (CACHE_DIR_ENV = "off")."""
-
 
 @functools.cache
 def _code_digest() -> bytes:
@@ -748,7 +740,7 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
     and a cached anatomy leaves rng where the build would have. An anatomy with lung trees is the
     one without them (the same draws: the trees draw nothing) plus the trees, so a run's motion
     check (twin.phantom.sim.check_motion, without trees) and its phantom share the first part.
-    Builds are also kept on disk for later processes (`anatomy_cache_dir`, ~3 s of a default
+    Builds are also kept on disk for later processes (twin.phantom.kept, ~3 s of a default
     run's set-up), under a key of the configs, the rng state, this package's anatomy code and the
     libraries' versions, so a changed build never loads an old one."""
     key = json.dumps([phantom.model_dump(mode="json"), tumor.model_dump(mode="json"), rng.bit_generator.state],

@@ -212,7 +212,7 @@ def overlap_mask(depth_m: np.ndarray, rays: np.ndarray, world_from_cam: np.ndarr
 
 def valid_box(depth_m: np.ndarray, margin: int = 1) -> tuple[slice, slice]:
     """Rows and columns spanning the pixels with depth > 0 (plus a margin): where the work is."""
-    r0, r1, c0, c1 = tof_kernels.valid_extent(depth_m)  # compiled: ~0.1 ms a frame, numpy 0.14-0.24
+    r0, r1, c0, c1 = tof_kernels.valid_extent(depth_m)  # compiled: ~0.1 ms a call, numpy 0.14-0.24
     if r1 == 0:
         return slice(0, 0), slice(0, 0)
     h, w = depth_m.shape

@@ -82,9 +82,8 @@ class VoxelGrid:
 
     def __setstate__(self, state: dict) -> None:
         state = dict(state)
-        if "occupancy_bits" in state:  # (a grid pickled before the bits were packed has its array)
-            bits, shape = state.pop("occupancy_bits")
-            state["occupancy"] = np.unpackbits(bits, count=int(np.prod(shape))).view(bool).reshape(shape)
+        bits, shape = state.pop("occupancy_bits")
+        state["occupancy"] = np.unpackbits(bits, count=int(np.prod(shape))).view(bool).reshape(shape)
         for name, value in state.items():
             object.__setattr__(self, name, value)
 
