@@ -10,7 +10,9 @@ from twin.config import parse_scenario
 from twin.phantom import Phantom
 from twin.scoring import pose_error
 from twin.sensors.calibration import (
+    CAPTURE_FRAMES,
     ChessboardPlate,
+    calibrate_camera,
     calibrate_rig,
     plate_visible_fraction,
     world_from_cam_eq12,
@@ -120,3 +122,28 @@ def test_a_plate_out_of_view_is_a_reported_failure(phantom):
         assert np.isnan(r.world_from_cam).all()
         error = pose_error(r.world_from_cam, np.eye(4))
         assert np.isnan(error.rot_err_deg) and np.isnan(error.trans_err_mm)
+
+
+def test_the_static_capture_is_one_render_per_unit_with_the_frames_of_one_render_per_frame(phantom):
+    """The plate scene does not move during the capture: calibrate_rig renders it once per unit and
+    corrupts that render for each capture frame. Its estimates equal, bit for bit, those from one
+    render per capture frame (the reference loop below), whose noise draws come in the same order."""
+    cfg = KinectConfig(noise=True)
+    with KinectRig.from_phantom(cfg, phantom) as rig:
+        plate = ChessboardPlate.from_config(cfg, phantom.bed_shift_m)
+        surface, rng = plate.surface(), np.random.default_rng(3)
+        reference = []
+        for camera in range(rig.n_cameras):
+            colors = []
+            for _ in range(CAPTURE_FRAMES):
+                frame, truth = rig.render_scene(camera, t_s=0.0, plate=surface)
+                colors.append(rig.corrupt(frame, truth, rng, others=[]).color)
+            reference.append(calibrate_camera(colors, camera, plate, rig.intrinsics))
+        rendered, render_scene = [], rig.render_scene
+        rig.render_scene = lambda camera, **kwargs: rendered.append(camera) or render_scene(camera, **kwargs)
+        results = calibrate_rig(rig, plate, np.random.default_rng(3))
+    assert rendered == [0, 1]
+    for result, expected in zip(results, reference, strict=True):
+        assert result.n_frames == CAPTURE_FRAMES
+        assert np.array_equal(result.world_from_cam, expected.world_from_cam)
+        assert result.reprojection_rms_px == expected.reprojection_rms_px

@@ -18,7 +18,8 @@ from twin.phantom.state import Mesh
 from twin.scoring import calibration_metrics, score_cross_calibration, transform_error
 from twin.sensors.calibration import CameraCalibration, ChessboardPlate, calibrate_rig
 from twin.sensors.kinect import KinectConfig, KinectRig
-from twin.sensors.cross_calibration import (capture_cross_calibration, cross_calibrate, fit_sphere, marker_placements,
+from twin.sensors.cross_calibration import (PLACEMENT_KINECT_FRAMES, _placement_capture, capture_cross_calibration,
+                                            cloud_marker_centers, cross_calibrate, fit_sphere, marker_placements,
                                             match_by_shape)
 from twin.sensors.marker_tracker import MarkerTracker, MarkerTrackerConfig, segments_blocked
 
@@ -171,6 +172,34 @@ def test_cross_calibration_without_noise_is_exact_to_01_mm(phantom, rest, breath
     assert cal.ok and cal.n_pairs == 15 and cal.residual_rms_mm < 0.1
     assert result.n_missing == 0
     assert result.err_max_mm < 0.1
+
+
+def test_a_placement_is_one_render_per_unit_with_the_fits_of_one_render_per_frame(phantom, rest):
+    """A placement's scene does not move during its capture: each unit renders it once and that
+    render is corrupted for each of its frames. The sphere fits equal, bit for bit, those from one
+    render per frame (the reference loop below, each frame lit by the other unit's clean render),
+    whose noise draws come in the same order."""
+    cfg = KinectConfig(noise=True)
+    centers = marker_placements(rest.skin, phantom.skin_region == SKIN_REGION_CHEST, rest.marker_radius_m,
+                                np.random.default_rng(0))[0]
+    scene = {"t_s": 0.0, "skin_vertices_m": rest.skin.vertices_m, "marker_centers_m": centers,
+             "marker_radius_m": rest.marker_radius_m}
+    with KinectRig.from_phantom(cfg, phantom) as rig:
+        tracker = MarkerTracker.from_phantom(MarkerTrackerConfig(), phantom)
+        rng = np.random.default_rng(5)
+        rendered = [rig.render_scene(camera, **scene) for camera in range(rig.n_cameras)
+                    for _ in range(PLACEMENT_KINECT_FRAMES)]
+        frames = [rig.corrupt(f, truth, rng, others=[g for g, _ in rendered if g.camera != f.camera][-1:])
+                  for f, truth in rendered]
+        reference = cloud_marker_centers(frames, rig.world_from_cam, rig, rest.marker_radius_m)
+        cameras, render_scene = [], rig.render_scene
+        rig.render_scene = lambda camera, **kwargs: cameras.append(camera) or render_scene(camera, **kwargs)
+        fits, _ = _placement_capture(rig, tracker, centers, rest.marker_radius_m, rest.skin.vertices_m, rest.skin,
+                                     rig.world_from_cam, np.random.default_rng(5), 0.0, PLACEMENT_KINECT_FRAMES, 1)
+    assert cameras == [0, 1]
+    assert len(fits) == len(reference) > 0
+    for fit, expected in zip(fits, reference, strict=True):
+        assert np.array_equal(fit.center_m, expected.center_m) and fit.n_points == expected.n_points
 
 
 NOISY_SEEDS = range(8)

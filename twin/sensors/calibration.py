@@ -272,12 +272,11 @@ def calibrate_rig(rig: KinectRig, plate: ChessboardPlate, rng: np.random.Generat
     surface = plate.surface()
     results = []
     for camera in range(rig.n_cameras):
-        colors = []
-        for _ in range(n_frames if rig.cfg.noise else 1):
-            frame, truth = rig.render_scene(camera, t_s=t_s, plate=surface)
-            if rig.cfg.noise:
-                frame = rig.corrupt(frame, truth, rng, others=[])
-            colors.append(frame.color)
+        # The scene is static: one clean render serves every capture frame (the frames differ by
+        # their noise only), a fifth of the renders of one per frame with the same frames bit for bit.
+        frame, truth = rig.render_scene(camera, t_s=t_s, plate=surface)
+        colors = [rig.corrupt(frame, truth, rng, others=[]).color for _ in range(n_frames)] if rig.cfg.noise \
+            else [frame.color]
         results.append(calibrate_camera(colors, camera, plate, rig.intrinsics))
     return results
 

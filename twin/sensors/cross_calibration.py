@@ -226,16 +226,14 @@ def _placement_capture(rig: KinectRig, tracker: MarkerTracker, centers_world: np
                        skin_vertices_m: np.ndarray | None, skin: Mesh | None, world_from_cam_est: np.ndarray,
                        rng: np.random.Generator, t_s: float, n_frames: int, n_samples: int
                        ) -> tuple[list[SphereFit], np.ndarray]:
-    rendered = []
-    for camera in range(rig.n_cameras):
-        for _ in range(n_frames if rig.cfg.noise else 1):
-            rendered.append(rig.render_scene(camera, t_s=t_s, skin_vertices_m=skin_vertices_m,
-                                             marker_centers_m=centers_world, marker_radius_m=radius_m))
+    # The scene is static: one clean render per unit serves its n_frames captures (they differ by
+    # their noise only), with the same frames bit for bit as one render per capture.
+    rendered = [rig.render_scene(camera, t_s=t_s, skin_vertices_m=skin_vertices_m, marker_centers_m=centers_world,
+                                 marker_radius_m=radius_m) for camera in range(rig.n_cameras)]
     frames = [f for f, _ in rendered]
     if rig.cfg.noise:
-        clean = {f.camera: f for f in frames}
-        frames = [rig.corrupt(f, truth, rng, others=[g for c, g in clean.items() if c != f.camera])
-                  for f, truth in rendered]
+        frames = [rig.corrupt(f, truth, rng, others=[g for g in frames if g.camera != f.camera])
+                  for f, truth in rendered for _ in range(n_frames)]
     fits = cloud_marker_centers(frames, world_from_cam_est, rig, radius_m)
     clean_sample = tracker.measure(t_s, centers_world, skin)
     samples = [tracker.corrupt(clean_sample, rng).centers_tracker_m for _ in range(n_samples)]
