@@ -19,6 +19,7 @@ from twin.phantom import Phantom
 from twin.phantom.state import Mesh, PhantomState
 from twin.sensors import tof_noise
 from twin.sensors.kinect import (
+    CV_FROM_GL,
     KINECT_V2,
     LABEL_BED,
     LABEL_MARKER0,
@@ -417,6 +418,35 @@ def test_compiled_read_back_and_valid_box_match_numpy(phantom_rig, state):
     for depth in (clean.depth_m, np.zeros((424, 512), np.float32), one, corners, one[:, ::-1]):
         for margin in (0, 1, 4):
             assert tof_noise.valid_box(depth, margin) == box_numpy(depth, margin)
+
+
+def test_the_lean_segmentation_pass_draws_what_pyrenders_draws(phantom, state):
+    # _Renderer._seg_pass against pyrender's own SEG pass on the same scene, bit for bit, for both
+    # units: the phantom with its markers, then with a plate added (a textured primitive, after a
+    # FLAT pass of pyrender's that leaves its own GL state), then with the plate removed again.
+    from twin.sensors.calibration import ChessboardPlate
+
+    cfg = KinectConfig()
+    with KinectRig.from_phantom(cfg, phantom) as rig:
+        gl = rig._gl
+
+        def pyrenders(camera):
+            gl.scene.set_pose(gl.camera_node, rig.world_from_cam[camera] @ CV_FROM_GL)
+            label, depth = gl.renderer.render(gl.scene, flags=gl._pr.RenderFlags.SEG, seg_node_map=gl.seg_map)
+            return depth, label
+
+        plate = ChessboardPlate.from_config(cfg, phantom.bed_shift_m).surface()
+        scenes = [{}, {"plate": plate}, {}]
+        for scene in scenes:
+            for camera in (1, 0):
+                frame, truth = rig.render_scene(camera, t_s=0.7, skin_vertices_m=state.skin.vertices_m,
+                                                marker_centers_m=state.marker_centers_m,
+                                                marker_radius_m=state.marker_radius_m, **scene)
+                depth, label = pyrenders(camera)
+                assert np.array_equal(frame.depth_m, depth) and np.array_equal(truth.label, label)
+                assert (label == LABEL_SKIN).any() and (label >= LABEL_MARKER0).any()
+                assert (label == LABEL_PLATE).any() == ("plate" in scene)
+        assert len(gl._seg_programs) >= 3   # the lean pass drew each primitive (skin, bed, markers, plate)
 
 
 def test_compiled_shading_is_opencvs(phantom_rig, state):

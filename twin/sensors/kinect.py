@@ -337,6 +337,8 @@ class _Renderer:
             _read_framebuffer, self.renderer._renderer, np.float32(znear_m), np.float32(zfar_m))
         self._single_sample_framebuffer()
         self.seg_map: dict = {}
+        self._seg_programs: dict | None = None
+        """Each primitive's segmentation program and uniform locations (`_seg_pass`); None before the first pass."""
 
     def add(self, vertices_m: np.ndarray, faces: np.ndarray, label: int, rgb: tuple[int, int, int],
             uv: np.ndarray | None = None, texture: np.ndarray | None = None, pose: np.ndarray | None = None):
@@ -356,6 +358,9 @@ class _Renderer:
     def remove(self, node) -> None:
         self.scene.remove_node(node)
         self.seg_map.pop(node, None)
+        if self._seg_programs is not None:
+            for primitive in node.mesh.primitives:
+                self._seg_programs.pop(primitive, None)
 
     def update_vertices(self, node, vertices_m: np.ndarray) -> None:
         """Rewrite a positions-only mesh's vertex buffer in place (no new GL objects)."""
@@ -390,10 +395,76 @@ class _Renderer:
         platform.make_uncurrent()
 
     def render(self, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Exact z-depth (H, W) float32 and label (H, W) uint8: one flat segmentation pass."""
+        """Exact z-depth (H, W) float32 and label (H, W) uint8: one flat segmentation pass
+        (pyrender's the first time, which uploads the scene and compiles the program; `_seg_pass` after)."""
         self.scene.set_pose(self.camera_node, world_from_cam @ CV_FROM_GL)
-        label, depth = self.renderer.render(self.scene, flags=self._pr.RenderFlags.SEG, seg_node_map=self.seg_map)
+        if self._seg_programs is None:
+            label, depth = self.renderer.render(self.scene, flags=self._pr.RenderFlags.SEG, seg_node_map=self.seg_map)
+            self._seg_programs = {}
+        else:
+            label, depth = self._seg_pass()
         return depth, label
+
+    def _seg_pass(self) -> tuple[np.ndarray, np.ndarray]:
+        """pyrender's segmentation pass (pyrender.Renderer._forward_pass with RenderFlags.SEG and
+        OffscreenRenderer.render around it) without its per-pass Python work: each primitive's
+        program and uniform locations are looked up once, and the GL state that pass sets for every
+        primitive (the same for all in a SEG pass) is set once. The same GL calls draw with the same
+        values in the same order, so the images are the same bit for bit (tests/test_kinect.py);
+        ~1.2 ms less a render of the default scene (experiments/results/notes/run_speed.md)."""
+        from OpenGL import GL
+
+        r, scene = self.renderer._renderer, self.scene
+        flags = self._pr.RenderFlags.SEG | self._pr.RenderFlags.OFFSCREEN
+        self.renderer._platform.make_current()
+        r._update_context(scene, flags)  # uploads meshes added since (marker spheres)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, r._main_fb_ms)
+        GL.glViewport(0, 0, r.viewport_width, r.viewport_height)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDepthRange(0.0, 1.0)
+        GL.glClearColor(0.0, 0.0, 0.0, 1.0)
+        GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+        GL.glDisable(GL.GL_MULTISAMPLE)
+        GL.glEnable(GL.GL_CULL_FACE)
+        GL.glEnable(GL.GL_BLEND)
+        GL.glCullFace(GL.GL_BACK)
+        GL.glBlendFunc(GL.GL_ONE, GL.GL_ZERO)
+        GL.glPolygonMode(GL.GL_FRONT_AND_BACK, GL.GL_FILL)
+        GL.glDisable(GL.GL_PROGRAM_POINT_SIZE)
+        view, projection = r._get_camera_matrices(scene)
+        view, projection = (np.ascontiguousarray(m.T, np.float32) for m in (view, projection))  # GL's column order
+        for node in r._sorted_mesh_nodes(scene):
+            if not node.mesh.is_visible or node not in self.seg_map:
+                continue
+            color = (np.asarray(self.seg_map[node]) / 255.0).astype(np.float32)
+            model = np.ascontiguousarray(scene.get_pose(node).T, np.float32)
+            for primitive in node.mesh.primitives:
+                program, at_view, at_projection, at_model, at_color = self._seg_program(primitive, flags)
+                GL.glUseProgram(program)
+                GL.glUniformMatrix4fv(at_view, 1, GL.GL_FALSE, view)
+                GL.glUniformMatrix4fv(at_projection, 1, GL.GL_FALSE, projection)
+                GL.glUniform3fv(at_color, 1, color)
+                GL.glUniformMatrix4fv(at_model, 1, GL.GL_FALSE, model)
+                GL.glBindVertexArray(primitive._vaid)
+                GL.glDrawElementsInstanced(primitive.mode, primitive.indices.size, GL.GL_UNSIGNED_INT, None,
+                                           1 if primitive.poses is None else len(primitive.poses))
+                GL.glBindVertexArray(0)
+        GL.glUseProgram(0)
+        GL.glFlush()
+        return r._read_main_framebuffer(scene, flags)
+
+    def _seg_program(self, primitive, flags) -> tuple[int, int, int, int, int]:
+        """The segmentation program pyrender draws `primitive` with and its uniforms' locations."""
+        if primitive not in self._seg_programs:
+            from OpenGL import GL
+            from pyrender.constants import ProgramFlags
+
+            program = self.renderer._renderer._get_primitive_program(primitive, flags, ProgramFlags.USE_MATERIAL)
+            pid = program._program_id
+            self._seg_programs[primitive] = (pid, *(GL.glGetUniformLocation(pid, n) for n in ("V", "P", "M", "color")))
+        return self._seg_programs[primitive]
 
     def render_flat_color(self, world_from_cam: np.ndarray, supersample: int = 1) -> np.ndarray:
         """Unlit albedo/texture color (H, W, 3) uint8 (for textured surfaces), the mean of
