@@ -135,8 +135,13 @@ KINECT_POINT_STRIDE_PX = 8
 DEPTH_MM_PER_M = 1000.0
 """Kinect depth goes to the recording as uint16 millimetres, the device's own unit and
 resolution (Kinect for Windows SDK 2.0: depth frames are UINT16 millimetres); 0 = no depth."""
-PNG_COMPRESSION = 3
-"""zlib level of the depth PNGs: level 9 would save ~8 % of their size for ~20x the encoding time."""
+PNG_DEPTH_OPTIONS = (cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+                     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE)
+"""OpenCV's PNG options for the depth images: zlib level 3, each row filtered by its left neighbour
+(SUB) and deflated as runs (RLE). A depth image is mostly runs (the background's zeros, smooth
+skin): on a default Kinect frame 4.2 ms and 39.2 kB, against 12.2 ms and 40.9 kB with OpenCV's
+adaptive filters and default strategy at the same level; level 9 would save ~8 % for ~20x the
+time (experiments/results/notes/run_speed.md)."""
 
 SAVE_FLUSH_TICK_S = 10.0
 """Rerun's batcher flushes a saved recording's chunks every 10 s of wall time (or at 2 MiB,
@@ -166,7 +171,7 @@ class RateGate:
 def depth_png_mm(depth_m: np.ndarray) -> bytes:
     """(H, W) metric depth (0 invalid) as a single-channel 16-bit PNG of millimetres, rounded."""
     mm = np.clip(np.rint(np.nan_to_num(depth_m, nan=0.0) * DEPTH_MM_PER_M), 0, np.iinfo(np.uint16).max)
-    ok, png = cv2.imencode(".png", mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    ok, png = cv2.imencode(".png", mm.astype(np.uint16), list(PNG_DEPTH_OPTIONS))
     if not ok:
         raise RuntimeError(f"PNG encoding of a {depth_m.shape} depth image failed")
     return png.tobytes()
