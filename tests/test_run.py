@@ -65,6 +65,16 @@ def test_recording_holds_every_frame(run_dir):
     expected_mm = (gt["tumor_center_m"][:, 1] - gt["tumor_center_m"][0, 1]) * 1e3
     assert sorted(si) == list(range(len(gt["t_s"])))
     assert np.allclose([si[k].as_py()[0] for k in sorted(si)], expected_mm, atol=1e-9)
+    # Every plot of the ground truth holds every frame (they go in batches: 101 frames, the last one alone).
+    center_mm = (gt["tumor_center_m"] - gt["tumor_center_m"][0]) * 1e3
+    for path, expected in (("plots/tumor/ap_mm", center_mm[:, 2]), ("plots/tumor/lr_mm", center_mm[:, 0]),
+                           ("plots/drivers/abdomen", gt["driver_abdomen"]), ("plots/drivers/chest", gt["driver_chest"]),
+                           ("plots/phase", gt["phase"])):
+        cells = back.per_frame(path, "Scalars:scalars")
+        assert sorted(cells) == list(range(len(gt["t_s"]))), path
+        assert np.allclose([cells[k].as_py()[0] for k in sorted(cells)], expected, atol=1e-9), path
+    sim_time = back.per_frame("plots/tumor/si_mm", "Scalars:scalars", "sim_time")
+    assert np.allclose(sorted(sim_time), gt["t_s"] * 1e9, atol=1.0)   # each frame also at its time (ns)
     # The resolved scenario rides along as recording properties (sweeps tell runs apart by them).
     assert back.static_cell("__properties/scenario", "breathing.tumor_si_mm").as_py() == [15.0]
     assert back.static_cell("__properties/scenario", "scenario.duration_s").as_py() == [2.0]

@@ -116,6 +116,13 @@ BED_RGBA = (70, 80, 95, 255)
 TUMOR_CENTER_RGBA = (255, 230, 0, 255)
 TUMOR_CENTER_RADIUS_M = 0.003
 MARKER_RGBA = (200, 200, 210, 255)
+STATE_SERIES_PATHS = (DRIVER_ABDOMEN_PATH, DRIVER_CHEST_PATH, PHASE_PATH, TUMOR_SI_PATH, TUMOR_AP_PATH, TUMOR_LR_PATH)
+"""The ground truth's plots, one value per GT frame (`RunRecorder.log_state`)."""
+
+SERIES_BATCH_FRAMES = 50
+"""GT frames whose scalars go in one `send_columns` per plot (a second at the default 50 Hz: a
+live viewer's plots then trail the 3D view by at most that)."""
+
 SERIES_RGBA: dict[str, tuple[int, int, int, int]] = {
     DRIVER_ABDOMEN_PATH: (31, 119, 180, 255),
     DRIVER_CHEST_PATH: (255, 127, 14, 255),
@@ -291,6 +298,8 @@ class RunRecorder:
         self._organ_vertex_counts: dict[str, int] = {}
         self._tumor_ref_m: np.ndarray | None = None
         self._xray_names: list[str] = []
+        self._state_series: list[tuple] = []
+        """log_state's scalars not yet sent: (frame, t_s, *one value per STATE_SERIES_PATHS)."""
         self._closed = False
         if mode == "none":
             return
@@ -396,14 +405,25 @@ class RunRecorder:
         center_m = np.asarray(state.tumor_center_m, dtype=np.float64)
         rec.log(TUMOR_CENTER_PATH, _positions(center_m[None], _POINT_POSITIONS))
         rec.log(MARKERS_PATH, _positions(state.marker_centers_m, _POINT_POSITIONS))
-        rec.log(DRIVER_ABDOMEN_PATH, rr.Scalars(state.driver_abdomen))
-        rec.log(DRIVER_CHEST_PATH, rr.Scalars(state.driver_chest))
-        rec.log(PHASE_PATH, rr.Scalars(float(state.phase)))
         assert self._tumor_ref_m is not None  # set by log_scene
         lr_mm, si_mm, ap_mm = (center_m - self._tumor_ref_m) * M_TO_MM
-        rec.log(TUMOR_SI_PATH, rr.Scalars(si_mm))
-        rec.log(TUMOR_AP_PATH, rr.Scalars(ap_mm))
-        rec.log(TUMOR_LR_PATH, rr.Scalars(lr_mm))
+        self._state_series.append((frame, state.t_s, state.driver_abdomen, state.driver_chest, float(state.phase),
+                                   si_mm, ap_mm, lr_mm))
+        if len(self._state_series) >= SERIES_BATCH_FRAMES:
+            self._send_state_series()
+
+    def _send_state_series(self) -> None:
+        """The ground-truth frames' scalars buffered by `log_state`, one column per plot: the same
+        values at the same frames and times as one `log` per frame and plot, for ~a tenth of the
+        time (0.11 ms a `log` call on the 2-core machine)."""
+        if not self._state_series or self._rec is None:
+            return
+        frames, t_s, *values = (np.array(column) for column in zip(*self._state_series))
+        self._state_series = []
+        times = [rr.TimeColumn(FRAME_TIMELINE, sequence=frames.astype(np.int64)),
+                 rr.TimeColumn(SIM_TIME_TIMELINE, duration=t_s)]
+        for path, column in zip(STATE_SERIES_PATHS, values, strict=True):
+            self._rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=column.astype(float)))
 
     def _organ_logged(self, name: str) -> bool:
         """Whether `[viz]` records this organ's mesh at all."""
@@ -575,6 +595,7 @@ class RunRecorder:
         rec = self._rec
         if rec is None:
             return
+        self._send_state_series()
         self._rec = None
         rec.flush()
         rec.disconnect()
