@@ -306,3 +306,14 @@ def test_recording_has_every_view_compressed_at_bounded_rates(run_dir, tmp_path)
             assert np.sqrt(np.mean((gray.astype(float) - xray["images"][k, v]) ** 2)) <= 2.5
         assert {f"world/xray/{name}/image/est_{m}" for m in ("2dr-layered", "3dr-layered", "template")} \
             <= back.paths()
+
+
+def test_a_failed_runs_status_gives_its_errors_first_line_with_text():
+    # multiprocessing's error for a script that starts a parallel run without the __main__ guard
+    # begins with a blank line: the status (and a sweep's table) shows the line that says something.
+    from twin.run.folder import error_line
+
+    bootstrap = RuntimeError("\n        An attempt has been made to start a new process before the\n        current process ...")
+    assert error_line(bootstrap) == "An attempt has been made to start a new process before the"
+    assert error_line(ValueError("one\ntwo")) == "one"
+    assert error_line(RuntimeError("")) == error_line(RuntimeError("\n \n")) == "RuntimeError"

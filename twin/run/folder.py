@@ -28,6 +28,12 @@ from twin.groundtruth import GT_NPZ, GT_STORE, gt_npz_arrays, open_gt_store
 from twin.store import StoreError, nbytes, open_store, write_npz
 
 
+def error_line(error: BaseException) -> str:
+    """An error as one line for a status file or a sweep's table: its message's first non-empty
+    line (multiprocessing's bootstrap error, for one, starts with a blank line), else its type's name."""
+    return next((line.strip() for line in str(error).splitlines() if line.strip()), type(error).__name__)
+
+
 @dataclass(frozen=True)
 class Kept:
     """What `keep_truth_and_observations` left in the folder."""

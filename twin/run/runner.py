@@ -27,7 +27,7 @@ from twin.config import Scenario, flat_parameters
 from twin.groundtruth import open_gt, open_gt_store
 from twin.phantom import Phantom, PhantomState, check_motion
 from twin.provenance import machine
-from twin.run.folder import RunFolder
+from twin.run.folder import RunFolder, error_line
 from twin.run.pipelines import pipelines_for
 from twin.scoring import motion_metrics
 from twin.stages import CLOCK, TimedCalls, stage
@@ -379,8 +379,7 @@ def _run_into_folder(scenario: Scenario, out_dir: Path, rerun: RerunMode, progre
             folder.remove_copied_stores()
         else:
             folder.keep_truth_and_observations(npz_budget_bytes)
-        message = str(error).splitlines()[0] if str(error) else type(error).__name__
-        folder.finish(f"error: {message}")
+        folder.finish(f"error: {error_line(error)}")
         raise
     finally:
         writer.shutdown(wait=True)

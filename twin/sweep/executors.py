@@ -43,6 +43,7 @@ def run_point(scenario: Scenario, point_dir: str, threads: int | None = None) ->
     would only take turns on the worker's core, and the process's start costs its imports."""
     _worker_setup(threads)
     from twin.run import run_scenario
+    from twin.run.folder import error_line
 
     folder = Path(point_dir)
     started = time.perf_counter()
@@ -50,7 +51,7 @@ def run_point(scenario: Scenario, point_dir: str, threads: int | None = None) ->
     try:
         run_scenario(scenario, folder, rerun="none", parallel=False if threads == 1 else None)
     except Exception as error:  # recorded from the status file; the sweep goes on
-        raised = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raised = error_line(error)
     wall_s = time.perf_counter() - started
     return outcome_from_folder(folder, wall_s, raised)
 
@@ -134,8 +135,9 @@ class Executor(Protocol):
 
 
 def _crashed(error: BaseException) -> Outcome:
-    message = str(error).splitlines()[0] if str(error) else type(error).__name__
-    return {"status": "failed", "error": f"worker died: {message}", "metrics": None, "wall_s": None}
+    from twin.run.folder import error_line
+
+    return {"status": "failed", "error": f"worker died: {error_line(error)}", "metrics": None, "wall_s": None}
 
 
 class SerialExecutor:
