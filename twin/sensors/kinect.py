@@ -411,7 +411,8 @@ class _Renderer:
         program and uniform locations are looked up once, and the GL state that pass sets for every
         primitive (the same for all in a SEG pass) is set once. The same GL calls draw with the same
         values in the same order, so the images are the same bit for bit (tests/test_kinect.py);
-        ~1.2 ms less a render of the default scene (experiments/results/notes/run_speed.md)."""
+        7.26 -> 6.44 CPU-ms a pass of the default scene, interleaved with pyrender's in one process
+        (experiments/results/notes/run_speed.md)."""
         from OpenGL import GL
 
         r, scene = self.renderer._renderer, self.scene
