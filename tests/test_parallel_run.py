@@ -204,20 +204,29 @@ def test_no_front_end_process_outlives_a_run_that_fails_before_taking_its_result
     import multiprocessing
     from pathlib import Path
 
+    from twin.run import consumer_process
     from twin.run.pipelines import XrayTrackingPipeline
 
     def fail(self, *args, **kwargs):
         raise RuntimeError("tracking broke")
 
     monkeypatch.setattr(XrayTrackingPipeline, "run", fail)
-    rings_before = set(Path("/dev/shm").glob("psm_*"))
+    # This run's rings, by name (other runs, such as another worker's tests, make their own meanwhile)
+    rings: list[str] = []
+
+    class RecordedRing(consumer_process.shared_memory.SharedMemory):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            rings.append(self.name)
+
+    monkeypatch.setattr(consumer_process.shared_memory, "SharedMemory", RecordedRing)
     scenario = load_scenario(ROOT / "scenes" / "regular.toml", {
         "scenario.duration_s": 1.0, "phantom.resolution": "coarse", "xray.size_px": 256,
         "surface.check_every_s": 0.0})
     with pytest.raises(RuntimeError, match="tracking broke"):
         run_scenario(scenario, tmp_path / "run", rerun="none", parallel=True)
     assert multiprocessing.active_children() == []
-    assert set(Path("/dev/shm").glob("psm_*")) <= rings_before
+    assert rings and not any((Path("/dev/shm") / name.lstrip("/")).exists() for name in rings)
     assert (tmp_path / "run" / "status").read_text().startswith("error: tracking broke")
 
 
