@@ -147,8 +147,7 @@ PNG_DEPTH_OPTIONS = (cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_FILTER, cv2
 """OpenCV's PNG options for the depth images: zlib level 3, each row filtered by its left neighbour
 (SUB) and deflated as runs (RLE). A depth image is mostly runs (the background's zeros, smooth
 skin): on a default Kinect frame 4.2 ms and 39.2 kB, against 12.2 ms and 40.9 kB with OpenCV's
-adaptive filters and default strategy at the same level; level 9 would save ~8 % for ~20x the
-time (experiments/results/notes/run_speed.md)."""
+adaptive filters and default strategy at the same level (experiments/results/notes/run_speed.md)."""
 
 SAVE_FLUSH_TICK_S = 10.0
 """Rerun's batcher flushes a saved recording's chunks every 10 s of wall time (or at 2 MiB,
@@ -414,8 +413,9 @@ class RunRecorder:
 
     def _send_state_series(self) -> None:
         """The ground-truth frames' scalars buffered by `log_state`, one column per plot: the same
-        values at the same frames and times as one `log` per frame and plot, for ~a tenth of the
-        time (0.11 ms a `log` call on the 2-core machine)."""
+        values at the same frames and times as one `log` per frame and plot (0.11 ms a call on the
+        2-core machine): log_state took 0.30 ms a frame against 1.12 ms
+        (experiments/results/notes/run_speed.md)."""
         if not self._state_series or self._rec is None:
             return
         frames, t_s, *values = (np.array(column) for column in zip(*self._state_series))
