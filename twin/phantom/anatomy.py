@@ -21,12 +21,10 @@ inside the skin, except the tumor, which lies inside its lung (tests check all o
 
 from __future__ import annotations
 
-import functools
 import json
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -725,11 +723,6 @@ _CODE = ("anatomy.py", "lung_trees.py", "state.py")
 _LIBRARIES = ("numpy", "scipy", "trimesh", "manifold3d", "numba")
 """What a build is, besides its configs and rng state: these modules' source and these versions."""
 
-@functools.cache
-def _code_digest() -> bytes:
-    """The anatomy code's digest (read once a process)."""
-    return kept.code_digest([Path(__file__).parent / name for name in _CODE], _LIBRARIES)
-
 
 def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Generator) -> Anatomy:
     """All rest meshes in the bed frame; ScenarioError if the tumor does not fit its lung (3 mm
@@ -747,7 +740,7 @@ def build_anatomy(phantom: PhantomConfig, tumor: TumorConfig, rng: np.random.Gen
                      sort_keys=True, default=str)
     with _BUILD_LOCK:  # one build at a time: threads asking for the same anatomy wait for it
         if key not in _BUILT:
-            path = kept.kept_path("anatomy", _code_digest(), key)
+            path = kept.kept_path("anatomy", kept.code_digest(_CODE, _LIBRARIES), key)
             built = kept.load_kept(path)
             if built is None:
                 built = _build_anatomy(phantom, tumor, rng), rng.bit_generator.state

@@ -9,12 +9,12 @@ one that cannot be read is computed again, and the `bound` most recently used of
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.metadata
 import os
 import pickle
 import threading
-from collections.abc import Sequence
 from pathlib import Path
 
 CACHE_DIR_ENV = "TWIN_CACHE_DIR"
@@ -32,11 +32,13 @@ def cache_dir() -> Path | None:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "twin"
 
 
-def code_digest(files: Sequence[Path], libraries: Sequence[str]) -> bytes:
-    """sha256 of the files' bytes and the libraries' installed versions."""
+@functools.cache
+def code_digest(modules: tuple[str, ...], libraries: tuple[str, ...]) -> bytes:
+    """sha256 of the bytes of these files of twin.phantom (e.g. "sim.py") and of the libraries'
+    installed versions; read once a process."""
     digest = hashlib.sha256()
-    for path in files:
-        digest.update(path.read_bytes())
+    for name in modules:
+        digest.update((Path(__file__).parent / name).read_bytes())
     for library in libraries:
         digest.update(f"{library} {importlib.metadata.version(library)}".encode())
     return digest.digest()

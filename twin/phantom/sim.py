@@ -29,11 +29,9 @@ rotation by quaternion slerp), so every sensor gets the state at its own timesta
 
 from __future__ import annotations
 
-import functools
 import hashlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -289,7 +287,8 @@ class Phantom:
         default phantom's 1.8 s build, 360 `mj_step`s) under a key of all that it reads: the
         MuJoCo model, the nodes and the drive's gains, the skin and its embedding and regions,
         the torso and tumor center, the field's amplitudes and the asked rises."""
-        path = kept.kept_path("calibration", _calibration_digest(), self._calibration_key(field))
+        path = kept.kept_path("calibration", kept.code_digest(_CALIBRATION_CODE, _CALIBRATION_LIBRARIES),
+                              self._calibration_key(field))
         found = kept.load_kept(path)
         if found is None:
             done = self._calibrate(field)
@@ -533,12 +532,6 @@ class Phantom:
         """The couch top, world frame."""
         mesh = bed_mesh(self.anatomy.torso)
         return Mesh(mesh.vertices_m - self.bed_shift_m, mesh.faces)
-
-
-@functools.cache
-def _calibration_digest() -> bytes:
-    """The calibration code's digest (read once a process)."""
-    return kept.code_digest([Path(__file__).parent / name for name in _CALIBRATION_CODE], _CALIBRATION_LIBRARIES)
 
 
 def _rescale(commanded: float, desired: float, realized: float) -> float:
