@@ -385,7 +385,6 @@ def test_compiled_edges_band_and_incidence_match_numpy(phantom_rig, state):
     assert np.abs(truth.cos_incidence - cos).max() <= 2 * np.finfo(np.float32).eps
 
 
-
 def test_compiled_read_back_and_valid_box_match_numpy(phantom_rig, state):
     # tof_kernels.linear_depth against numpy's float32 expression it replaced (the flip, 0 where
     # nothing is hit) bit for bit, on window depths of every kind (0, 1, and between), and

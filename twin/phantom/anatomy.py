@@ -710,7 +710,6 @@ def tumor_mesh(cfg: TumorConfig, rng: np.random.Generator) -> Mesh:
     return _oriented(mesh.vertices, mesh.faces)
 
 
-
 ANATOMY_CACHE_SIZE = 8
 """Anatomies kept per process (a few MB each)."""
 _BUILT: OrderedDict[str, tuple[Anatomy, dict]] = OrderedDict()
