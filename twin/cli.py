@@ -126,7 +126,8 @@ def bench_run(
     result = measure(scenario, duration, serial=serial, bare=bare)
     width = max(len(k) for k in result["stages"])
     for name, v in result["stages"].items():
-        typer.echo(f"  {name:<{width}}  {v['s']:8.2f} s  {v['calls']:6d} calls  {v['ms_per_call']:9.2f} ms/call")
+        typer.echo(f"  {name:<{width}}  {v['s']:8.2f} s  {v['cpu_s']:8.2f} CPU-s  {v['calls']:6d} calls  "
+                   f"{v['ms_per_call']:9.2f} ms/call")
     report(result, out)
 
 

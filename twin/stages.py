@@ -1,12 +1,17 @@
-"""Wall time per named stage of a run, process-wide, for `twin bench run`.
+"""Wall and CPU time per named stage of a run, process-wide, for `twin bench run`.
 
 A stage is a name (`kinect0.render`, `surface.front_end`, ...); `stage(name)` adds the wall
-time of its block to that name's total and call count. The totals are kept in one
-thread-safe `StageClock` (`CLOCK`), so that work on worker threads (twin.run.sensors'
-parallel lanes) is counted too; with lanes running at the same time the stages' sum exceeds
-the run's wall time, which is the point of the lanes. Stages may nest (a stage's total then
-includes the inner one's). Timing costs two perf_counter calls and a lock per block: it is
-always on. Nothing here imports the rest of twin.
+time of its block, and the CPU time its thread spent in it, to that name's totals and call
+count. The totals are kept in one thread-safe `StageClock` (`CLOCK`), so that work on worker
+threads (twin.run.sensors' parallel lanes) is counted too; with lanes running at the same time
+the stages' wall sum exceeds the run's wall time, which is the point of the lanes.
+
+The CPU time is the calling thread's own (time.thread_time): it is what bounds a run on a
+machine whose cores are all busy, where a stage's wall time also holds its waits for a core.
+It leaves out what a stage hands to other threads (numba's parallel kernels, Mesa's llvmpipe
+rasterizer, a pool's workers), which the process's total CPU time still counts. Stages may nest
+(a stage's totals then include the inner one's). Timing costs two clock reads of each kind and
+a lock per block: it is always on. Nothing here imports the rest of twin.
 """
 
 from __future__ import annotations
@@ -19,34 +24,36 @@ from contextlib import contextmanager
 
 
 class StageClock:
-    """Totals of wall time (s) and calls per stage name."""
+    """Totals of wall time (s), thread CPU time (s) and calls per stage name."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._totals: dict[str, list] = {}
 
-    def add(self, name: str, seconds: float) -> None:
+    def add(self, name: str, seconds: float, cpu_s: float) -> None:
         with self._lock:
-            entry = self._totals.setdefault(name, [0.0, 0])
+            entry = self._totals.setdefault(name, [0.0, 0, 0.0])
             entry[0] += seconds
             entry[1] += 1
+            entry[2] += cpu_s
 
     def merge(self, totals: dict[str, dict[str, float]]) -> None:
         """Add another clock's `totals()` (a child process's stages) to this one."""
         with self._lock:
             for name, entry in totals.items():
-                mine = self._totals.setdefault(name, [0.0, 0])
+                mine = self._totals.setdefault(name, [0.0, 0, 0.0])
                 mine[0] += entry["s"]
                 mine[1] += entry["calls"]
+                mine[2] += entry["cpu_s"]
 
     def reset(self) -> None:
         with self._lock:
             self._totals.clear()
 
     def totals(self) -> dict[str, dict[str, float]]:
-        """{name: {"s": total wall s, "calls": n}}, names sorted."""
+        """{name: {"s": total wall s, "calls": n, "cpu_s": total thread CPU s}}, names sorted."""
         with self._lock:
-            return {name: {"s": s, "calls": n} for name, (s, n) in sorted(self._totals.items())}
+            return {name: {"s": s, "calls": n, "cpu_s": cpu} for name, (s, n, cpu) in sorted(self._totals.items())}
 
 
 CLOCK = StageClock()
@@ -55,12 +62,13 @@ CLOCK = StageClock()
 
 @contextmanager
 def stage(name: str) -> Iterator[None]:
-    """Add the block's wall time to stage `name` of CLOCK (also when the block raises)."""
-    started = time.perf_counter()
+    """Add the block's wall time and its thread's CPU time to stage `name` of CLOCK (also when
+    the block raises)."""
+    started, cpu_started = time.perf_counter(), time.thread_time()
     try:
         yield
     finally:
-        CLOCK.add(name, time.perf_counter() - started)
+        CLOCK.add(name, time.perf_counter() - started, time.thread_time() - cpu_started)
 
 
 def timed(function: Callable, name: str) -> Callable:

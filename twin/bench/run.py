@@ -1,12 +1,13 @@
 """`twin bench run`: the default scenario end to end, as `twin run` runs it.
 
 One run of the scenario (every sensor and pipeline it declares, Rerun saving to a file, the
-run folder written) in this process: its wall time, realtime factor, wall time per stage
-(twin.stages: the phantom's stepping, ground-truth logging, each Kinect's render and noise,
-the surface front end, the X-ray pair and its noise, each tracker, the surface estimate with
-LLE, Rerun logging, writing), peak memory (ru_maxrss of this process, taken right after the
+run folder written) in this process: its wall time, realtime factor, wall and thread CPU time
+per stage (twin.stages: the phantom's stepping, ground-truth logging, each Kinect's render and
+noise, the surface front end, the X-ray pair and its noise, each tracker, the surface estimate
+with LLE, Rerun logging, writing), peak memory (ru_maxrss of this process, taken right after the
 run), the CPU time it took (user + system, of this process and the child processes it waited
-for, os.times), and the sizes of recording.rrd, gt.npz and estimates.npz.
+for, os.times; the children's apart: the surface front end's process), and the sizes of
+recording.rrd, gt.npz and estimates.npz.
 
 The CPU time bounds what overlapping can give: on n cores a run cannot go faster than
 simulated_s * n / cpu_s times real time (`realtime_factor_cpu_bound`), however its work is split.
@@ -84,14 +85,20 @@ def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
     wall_s = time.perf_counter() - started
     cpu_after = os.times()
     cpu_s = sum(cpu_after[k] - cpu_before[k] for k in range(4))  # user, system; children's user, system
+    children_cpu_s = sum(cpu_after[k] - cpu_before[k] for k in (2, 3))
     metrics = json.loads((out_dir / "metrics.json").read_text())
-    return {"wall_s": wall_s, "cpu_s": cpu_s, "stages": CLOCK.totals(), "metrics": metrics}
+    return {"wall_s": wall_s, "cpu_s": cpu_s, "children_cpu_s": children_cpu_s, "stages": CLOCK.totals(),
+            "metrics": metrics}
 
 
 def _stage_table(stages: dict, duration_s: float) -> dict:
-    """Each stage: total wall s, calls, ms per call and its share of one simulated second."""
+    """Each stage: total wall s, calls, ms per call and its share of one simulated second, and the
+    same of the CPU time its own thread spent in it (twin.stages: what it hands to other threads,
+    numba's or llvmpipe's, is not in it)."""
     return {name: {"s": v["s"], "calls": v["calls"], "ms_per_call": v["s"] / v["calls"] * 1e3,
-                   "s_per_simulated_s": v["s"] / duration_s} for name, v in stages.items()}
+                   "s_per_simulated_s": v["s"] / duration_s, "cpu_s": v["cpu_s"],
+                   "cpu_ms_per_call": v["cpu_s"] / v["calls"] * 1e3, "cpu_s_per_simulated_s": v["cpu_s"] / duration_s}
+            for name, v in stages.items()}
 
 
 def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = True, bare: bool = True,
@@ -127,6 +134,7 @@ def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = 
         "realtime_factor": duration_s / main["wall_s"],
         "cpu_s": main["cpu_s"],
         "cpu_s_per_simulated_s": main["cpu_s"] / duration_s,
+        "children_cpu_s": main["children_cpu_s"],
         "cores": os.cpu_count(),
         "realtime_factor_cpu_bound": duration_s * os.cpu_count() / main["cpu_s"],
         "imports_s": imports_s,

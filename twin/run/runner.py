@@ -220,7 +220,7 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
     caller closes them (`Simulation.close_pipelines`); by default all is done on return."""
     meta = scenario.scenario
     parallel = meta.parallel if parallel is None else parallel
-    setup_started = time.perf_counter()
+    setup_started, setup_cpu_started = time.perf_counter(), time.thread_time()
     streams = random_streams(scenario)
     pipelines = pipelines_for(scenario) if sensors else []
     stores: list[ChunkedWriter] = []
@@ -260,7 +260,8 @@ def simulate(scenario: Scenario, recorder=None, progress: bool = False,
                 with stage(f"setup.{name}.link"):  # e.g. the Kinect-NDI cross-calibration
                     link(sim.sensors, phantom, sensor_rngs[CROSS_CALIBRATION_STREAM])
         keepers = [s.keeper for s in sim.sensors.values() if hasattr(s, "keeper")]
-        CLOCK.add("setup", time.perf_counter() - setup_started)  # phantom, rigs, calibrations
+        CLOCK.add("setup", time.perf_counter() - setup_started,  # phantom, rigs, calibrations
+                  time.thread_time() - setup_cpu_started)
         if on_start is not None:
             on_start(sim)
         try:
