@@ -37,6 +37,15 @@ def test_bench_run_reports_cpu_time_within_what_the_cores_give(tmp_path):
     for name in ("simulation", "surface.front_end"):
         assert figures["stages"][name]["cpu_s"] > 0.3 * figures["stages"][name]["s"], name
     assert 0.0 < figures["children_cpu_s"] < cpu_s
+    # This process's CPU time by thread adds up to its own (the unread rest is what ended between
+    # two readings: a few tenths of a second at most); the simulation's thread and both lanes
+    # computed, and llvmpipe rendered on its own threads.
+    threads = figures["thread_cpu_s"]
+    assert sum(threads.values()) == pytest.approx(cpu_s - figures["children_cpu_s"], abs=1e-6)
+    assert -0.05 <= threads["unread"] < 0.1 * cpu_s + 0.5, threads  # os.times and /proc tick at 10 ms
+    for name in ("MainThread", "twin-lane-kinect", "twin-lane-xray"):
+        assert threads[name] > 0.0, name
+    assert threads["MainThread"] >= figures["stages"]["simulation"]["cpu_s"] - 0.05
 
 
 def test_a_stage_counts_its_threads_cpu_time_not_its_waits():

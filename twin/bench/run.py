@@ -6,8 +6,9 @@ per stage (twin.stages: the phantom's stepping, ground-truth logging, each Kinec
 noise, the surface front end, the X-ray pair and its noise, each tracker, the surface estimate
 with LLE, Rerun logging, writing), peak memory (ru_maxrss of this process, taken right after the
 run), the CPU time it took (user + system, of this process and the child processes it waited
-for, os.times; the children's apart: the surface front end's process), and the sizes of
-recording.rrd, gt.npz and estimates.npz.
+for, os.times; the children's apart: the surface front end's process) with this process's part
+by thread (`ThreadCPU`: the lanes, llvmpipe's rasterizer, numba's and OpenMP's workers, the
+writer), and the sizes of recording.rrd, gt.npz and estimates.npz.
 
 The CPU time bounds what overlapping can give: on n cores a run cannot go faster than
 simulated_s * n / cpu_s times real time (`realtime_factor_cpu_bound`), however its work is split.
@@ -25,8 +26,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -71,6 +74,80 @@ def _bare_step_ms(scenario, steps: int = 200) -> float:
     return (time.perf_counter() - started) / steps * 1e3
 
 
+THREAD_SAMPLE_S = 0.5
+"""How often `ThreadCPU` reads the threads' CPU times, s: a thread that lives less long may be
+missed; a reading costs ~1 ms of CPU (counted in the run's CPU time, not in any thread's)."""
+
+
+def _thread_group(name: str) -> str:
+    """A thread's name without its pool or worker number (`llvmpipe-1`, `twin-write_0`)."""
+    return re.sub(r"[-_]\d+$", "", name)
+
+
+class ThreadCPU:
+    """CPU time (user + system, s) of this process's threads over a block, by thread name, read
+    from /proc/self/task every THREAD_SAMPLE_S: Python's threads by their names (`MainThread`,
+    `twin-lane-xray`, ...), native ones by the name their library gives them (`llvmpipe`);
+    threads a library leaves unnamed (numba's and OpenMP's workers) share the process's name.
+    Each thread counts from the block's start (a thread older than the block from its CPU time
+    then) to its last reading: what a thread spends after it, if it ends before the next, is in
+    no group (`_one_run` gives it as `unread`). `groups` is None where /proc is not there (not
+    Linux)."""
+
+    def __init__(self) -> None:
+        self.groups: dict[str, float] | None = None
+        self._start: dict[str, float] = {}
+        self._last: dict[str, tuple[str, float]] = {}
+        self._names: dict[str, str] = {}
+        self._stop = threading.Event()
+        self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+    def _read(self) -> dict[str, tuple[str, float]]:
+        """{thread id: (its OS name, its CPU s)} of the threads alive now."""
+        out = {}
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                with open(f"/proc/self/task/{tid}/stat", "rb") as f:
+                    stat = f.read()
+            except OSError:  # the thread ended meanwhile
+                continue
+            name, _, rest = stat.partition(b" (")[2].rpartition(b")")
+            fields = rest.split()
+            out[tid] = (name.decode(errors="replace"), (int(fields[11]) + int(fields[12])) / self._tick)  # utime, stime
+        return out
+
+    def _sample(self) -> None:
+        for thread in threading.enumerate():
+            if thread.native_id is not None:
+                self._names[str(thread.native_id)] = thread.name
+        self._last.update(self._read())
+
+    def _loop(self) -> None:
+        while not self._stop.wait(THREAD_SAMPLE_S):
+            self._sample()
+
+    def __enter__(self) -> ThreadCPU:
+        if os.path.isdir("/proc/self/task"):
+            self._start = {tid: cpu for tid, (_, cpu) in self._read().items()}
+            self._thread = threading.Thread(target=self._loop, name="twin-bench-threads", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if not self._start:
+            return
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+        groups: dict[str, float] = {}
+        for tid, (comm, cpu) in self._last.items():
+            name = self._names.get(tid, comm)
+            if name != "twin-bench-threads":
+                key = _thread_group(name)
+                groups[key] = groups.get(key, 0.0) + cpu - self._start.get(tid, 0.0)
+        self.groups = dict(sorted(groups.items(), key=lambda item: -item[1]))
+
+
 def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
     from twin.run import PipelineError, run_scenario
     from twin.stages import CLOCK
@@ -78,17 +155,20 @@ def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
     CLOCK.reset()
     cpu_before = os.times()
     started = time.perf_counter()
-    try:
-        run_scenario(scenario, out_dir, rerun="save", parallel=parallel)
-    except PipelineError:
-        pass  # a pipeline that cannot run on this input: its status and metrics.json say so
+    with ThreadCPU() as threads:
+        try:
+            run_scenario(scenario, out_dir, rerun="save", parallel=parallel)
+        except PipelineError:
+            pass  # a pipeline that cannot run on this input: its status and metrics.json say so
     wall_s = time.perf_counter() - started
     cpu_after = os.times()
     cpu_s = sum(cpu_after[k] - cpu_before[k] for k in range(4))  # user, system; children's user, system
     children_cpu_s = sum(cpu_after[k] - cpu_before[k] for k in (2, 3))
+    if threads.groups is not None:  # what no reading caught: threads that ended between two, the sampler
+        threads.groups["unread"] = cpu_s - children_cpu_s - sum(threads.groups.values())
     metrics = json.loads((out_dir / "metrics.json").read_text())
-    return {"wall_s": wall_s, "cpu_s": cpu_s, "children_cpu_s": children_cpu_s, "stages": CLOCK.totals(),
-            "metrics": metrics}
+    return {"wall_s": wall_s, "cpu_s": cpu_s, "children_cpu_s": children_cpu_s, "thread_cpu_s": threads.groups,
+            "stages": CLOCK.totals(), "metrics": metrics}
 
 
 def _stage_table(stages: dict, duration_s: float) -> dict:
@@ -135,6 +215,7 @@ def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = 
         "cpu_s": main["cpu_s"],
         "cpu_s_per_simulated_s": main["cpu_s"] / duration_s,
         "children_cpu_s": main["children_cpu_s"],
+        "thread_cpu_s": main["thread_cpu_s"],
         "cores": os.cpu_count(),
         "realtime_factor_cpu_bound": duration_s * os.cpu_count() / main["cpu_s"],
         "imports_s": imports_s,
@@ -158,6 +239,7 @@ def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = 
         out[f"{key}_wall_s"] = other["wall_s"]
         out[f"{key}_realtime_factor"] = duration_s / other["wall_s"]
         out[f"{key}_cpu_s"] = other["cpu_s"]
+        out[f"{key}_thread_cpu_s"] = other["thread_cpu_s"]
         out["serial_over_parallel_wall"] = (other["wall_s"] / main["wall_s"]) if sc.scenario.parallel \
             else (main["wall_s"] / other["wall_s"])
         out[f"{key}_stages"] = _stage_table(other["stages"], duration_s)
