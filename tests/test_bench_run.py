@@ -40,7 +40,7 @@ def test_bench_run_reports_cpu_time_within_what_the_cores_give(tmp_path):
     # two readings: a few tenths of a second at most), and the simulation's thread and both lanes
     # computed.
     threads = figures["thread_cpu_s"]
-    assert sum(threads.values()) == pytest.approx(cpu_s - figures["children_cpu_s"], abs=1e-6)
+    assert sum(threads.values()) == pytest.approx(cpu_s - figures["children_cpu_s"], abs=0.03)  # os.times read apart
     assert -0.05 <= threads["unread"] < 0.1 * cpu_s + 0.5, threads  # os.times and /proc tick at 10 ms
     for name in ("MainThread", "twin-lane-kinect", "twin-lane-xray"):
         assert threads[name] > 0.0, name

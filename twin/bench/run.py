@@ -91,8 +91,9 @@ class ThreadCPU:
     threads a library leaves unnamed (numba's and OpenMP's workers) share the process's name.
     Each thread counts from the block's start (a thread older than the block from its CPU time
     then) to its last reading: what a thread spends after it, if it ends before the next, is in
-    no group (`_one_run` gives it as `unread`). `groups` is None where /proc is not there (not
-    Linux)."""
+    no thread's group but in `unread` (the process's CPU time over the block, os.times, less the
+    groups: the sampler's own readings are there too). `groups` is None where /proc is not there
+    (not Linux)."""
 
     def __init__(self) -> None:
         self.groups: dict[str, float] | None = None
@@ -101,6 +102,7 @@ class ThreadCPU:
         self._names: dict[str, str] = {}
         self._stop = threading.Event()
         self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self._process_cpu_s = 0.0
 
     def _read(self) -> dict[str, tuple[str, float]]:
         """{thread id: (its OS name, its CPU s)} of the threads alive now."""
@@ -128,6 +130,7 @@ class ThreadCPU:
 
     def __enter__(self) -> ThreadCPU:
         if os.path.isdir("/proc/self/task"):
+            self._process_cpu_s = _own_cpu_s()
             self._start = {tid: cpu for tid, (_, cpu) in self._read().items()}
             self._thread = threading.Thread(target=self._loop, name="twin-bench-threads", daemon=True)
             self._thread.start()
@@ -146,6 +149,13 @@ class ThreadCPU:
                 key = _thread_group(name)
                 groups[key] = groups.get(key, 0.0) + cpu - self._start.get(tid, 0.0)
         self.groups = dict(sorted(groups.items(), key=lambda item: -item[1]))
+        self.groups["unread"] = _own_cpu_s() - self._process_cpu_s - sum(self.groups.values())
+
+
+def _own_cpu_s() -> float:
+    """User + system CPU time of this process (its threads, not its children), s."""
+    t = os.times()
+    return t.user + t.system
 
 
 def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
@@ -164,8 +174,6 @@ def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
     cpu_after = os.times()
     cpu_s = sum(cpu_after[k] - cpu_before[k] for k in range(4))  # user, system; children's user, system
     children_cpu_s = sum(cpu_after[k] - cpu_before[k] for k in (2, 3))
-    if threads.groups is not None:  # what no reading caught: threads that ended between two, the sampler
-        threads.groups["unread"] = cpu_s - children_cpu_s - sum(threads.groups.values())
     metrics = json.loads((out_dir / "metrics.json").read_text())
     return {"wall_s": wall_s, "cpu_s": cpu_s, "children_cpu_s": children_cpu_s, "thread_cpu_s": threads.groups,
             "stages": CLOCK.totals(), "metrics": metrics}
