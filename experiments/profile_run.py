@@ -25,7 +25,7 @@ from pathlib import Path
 from twin.bench.report import reference_numpy_ms
 from twin.config import load_scenario
 from twin.provenance import provenance, relative_path, revision_label
-from twin.run import run_scenario
+from twin.run import PipelineError, run_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "scenes" / "regular.toml"
@@ -66,6 +66,18 @@ def _find(stats: pstats.Stats, name: str, suffix: str) -> tuple[float, float, in
     return cum, tot, calls
 
 
+def _warm_up(out_dir: Path) -> None:
+    """A 1 s run first, unprofiled: in a checkout whose numba kernels are not in their cache yet
+    (a new clone or worktree: numba keys its cache by the source file's path) they compile on
+    their first call, which would be most of a profiled 6 s (25 s warm against 83 s cold at
+    e632532); the anatomy and the drive calibration get kept the same way."""
+    warm = load_scenario(SCENE, {"scenario.duration_s": 1.0, "scenario.parallel": False})
+    try:
+        run_scenario(warm, out_dir, rerun="none")
+    except PipelineError:
+        pass  # 1 s holds no breathing turn: the surface estimate refuses it, after every sensor ran
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=6.0, help="scenario.duration_s of the profiled run")
@@ -75,6 +87,7 @@ def main(argv: list[str] | None = None) -> None:
     reference_ms = reference_numpy_ms()
     profile = cProfile.Profile()
     with tempfile.TemporaryDirectory(prefix="twin-profile-") as tmp:
+        _warm_up(Path(tmp) / "warm-up")
         started = time.perf_counter()
         profile.enable()
         run_scenario(scenario, Path(tmp) / "run", rerun="save")
