@@ -400,6 +400,41 @@ def test_the_drive_calibration_is_kept_on_disk_for_later_processes(monkeypatch, 
     assert calls == [1, 1] and len(list((tmp_path / "calibration").glob("*.pickle"))) == 2
 
 
+def test_the_lung_cuts_are_kept_on_disk_for_later_processes(monkeypatch, tmp_path):
+    """A phantom's lung cells (manifold3d cuts of each lung by the tets) are written to the cache
+    folder and loaded by a later phantom (here with the cut broken) equal field for field, bit for
+    bit; lungs that differ (one lung moved by 1 um) are cut again, and with the cache off nothing
+    is kept."""
+    import dataclasses
+
+    from twin.phantom import kept, parenchyma
+    from twin.phantom.state import Mesh
+
+    monkeypatch.setenv(kept.CACHE_DIR_ENV, str(tmp_path))
+    scenario = parse_scenario({"scenario": {"duration_s": 1.0}, "phantom": {"resolution": "coarse", "lung_trees": False}})
+    phantom = Phantom(scenario, np.random.default_rng(3))
+    lungs = {n: phantom.anatomy.organs[n] for n in ("lung_left", "lung_right")}
+    first = parenchyma.cut_lungs(phantom.tet, lungs)
+    assert len(list((tmp_path / "lung_cuts").glob("*.pickle"))) == 1
+    real = parenchyma.cut_lung
+    monkeypatch.setattr(parenchyma, "cut_lung", lambda *a: pytest.fail("cut instead of loaded"))
+    again = Phantom(scenario, np.random.default_rng(3)).parenchyma.cells
+    assert list(again) == list(first)
+    for name in first:
+        for field in dataclasses.fields(parenchyma.RestCells):
+            a, b = getattr(first[name], field.name), getattr(again[name], field.name)
+            assert a.dtype == b.dtype and np.array_equal(a, b), (name, field.name)
+
+    calls = []
+    monkeypatch.setattr(parenchyma, "cut_lung", lambda tet, lung: calls.append(1) or real(tet, lung))
+    moved = {**lungs, "lung_left": Mesh(lungs["lung_left"].vertices_m + 1e-6, lungs["lung_left"].faces)}
+    parenchyma.cut_lungs(phantom.tet, moved)
+    assert calls == [1, 1] and len(list((tmp_path / "lung_cuts").glob("*.pickle"))) == 2
+    monkeypatch.setenv(kept.CACHE_DIR_ENV, "off")
+    parenchyma.cut_lungs(phantom.tet, lungs)
+    assert calls == [1, 1, 1, 1] and len(list((tmp_path / "lung_cuts").glob("*.pickle"))) == 2
+
+
 def test_slerp_matrix_is_scipys_slerp():
     # The phantom's tumor rotation between two physics steps: scipy's Slerp is the independent
     # reference (rotation vector of the relative rotation, scaled). Pairs from nearly equal

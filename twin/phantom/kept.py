@@ -1,4 +1,5 @@
-"""Results kept on disk between processes: the phantom's built anatomies and drive calibrations.
+"""Results kept on disk between processes: the phantom's built anatomies, drive calibrations and
+lung cuts.
 
 Each is a pickle under `cache_dir()/<kind>/<sha256 of its code digest and key>.pickle`. The code
 digest covers the source of the modules that compute the result and the versions of the

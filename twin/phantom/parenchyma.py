@@ -17,11 +17,13 @@ mu_lung * L_nested * max |1/J - ratio| over the tets it crosses.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
+from twin.phantom import kept
 from twin.phantom.lung_trees import to_manifold
 from twin.phantom.state import LungCells, Mesh
 from twin.phantom.tetmesh import TetMesh
@@ -30,6 +32,11 @@ _TET_FACES = np.array([(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)])
 """Outward faces of a tet (a, b, c, d) of positive volume det(b - a, c - a, d - a) > 0."""
 WHOLE_TET_TOLERANCE = 1e-9
 """A cell whose volume is within this fraction of its tet's is the whole tet."""
+CUTS_KEPT = 100
+"""Lung cuts kept on disk (~2 MB each: twin.phantom.kept); beyond it the least recently used go."""
+_CUT_CODE = ("parenchyma.py", "lung_trees.py", "state.py")
+_CUT_LIBRARIES = ("numpy", "manifold3d")
+"""What a cut is, besides its tets and lungs: these modules' source and these versions."""
 
 
 def tet_volumes_m3(nodes_m: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -141,13 +148,30 @@ def cut_lung(tet: TetMesh, lung: Mesh) -> RestCells:
                      faces=faces.astype(np.int32), face_inner=inner, face_outer=outer, volume_rest_m3=volumes)
 
 
+def cut_lungs(tet: TetMesh, lungs: dict[str, Mesh]) -> dict[str, RestCells]:
+    """`cut_lung` of each lung, kept on disk for later processes (twin.phantom.kept: ~0.9 s and
+    ~1.4 CPU-s of manifold3d for a default phantom, at its first X-ray pair) under a key of the
+    tets' rest nodes and the lungs' names and meshes."""
+    digest = hashlib.sha256(repr(list(lungs)).encode())
+    for array in (tet.nodes_m, tet.tets, *(a for mesh in lungs.values() for a in (mesh.vertices_m, mesh.faces))):
+        array = np.ascontiguousarray(array)
+        digest.update(repr((array.dtype.str, array.shape)).encode())
+        digest.update(array.tobytes())
+    path = kept.kept_path("lung_cuts", kept.code_digest(_CUT_CODE, _CUT_LIBRARIES), digest.hexdigest())
+    cells = kept.load_kept(path)
+    if cells is None:
+        cells = {name: cut_lung(tet, mesh) for name, mesh in lungs.items()}
+        kept.keep(path, cells, CUTS_KEPT)
+    return cells
+
+
 class Parenchyma:
     """Both lungs' cells and the density ratios of the organs nested in them, for one phantom."""
 
     def __init__(self, tet: TetMesh, lungs: dict[str, Mesh], nested: dict[str, tuple[str, np.ndarray]]):
         """nested: organ name -> (its lung, (K,) tets whose mean 1/J it takes)."""
         self.tet = tet
-        self.cells = {name: cut_lung(tet, mesh) for name, mesh in lungs.items()}
+        self.cells = cut_lungs(tet, lungs)
         self.nested = nested
         self._rest_volume = tet_volumes_m3(tet.nodes_m, tet.tets)
 

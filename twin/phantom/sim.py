@@ -249,7 +249,8 @@ class Phantom:
 
     @property
     def parenchyma(self) -> Parenchyma:
-        """The lungs cut into cells per tet (built on first use: manifold3d cuts, ~1 s)."""
+        """The lungs cut into cells per tet (built on first use: manifold3d cuts, ~1 s, kept on disk
+        for later processes: twin.phantom.parenchyma.cut_lungs)."""
         if self._parenchyma is None:
             tet_index = {tuple(sorted(t)): k for k, t in enumerate(self.tet.tets.tolist())}
 
