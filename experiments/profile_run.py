@@ -70,7 +70,7 @@ def _warm_up(out_dir: Path) -> None:
     """A 1 s run first, unprofiled: in a checkout whose numba kernels are not in their cache yet
     (a new clone or worktree: numba keys its cache by the source file's path) they compile on
     their first call, which would be most of a profiled 6 s (25 s warm against 83 s cold at
-    e632532); the anatomy and the drive calibration get kept the same way."""
+    e632532); the anatomy, the drive calibration and the lung cuts get kept the same way."""
     warm = load_scenario(SCENE, {"scenario.duration_s": 1.0, "scenario.parallel": False})
     try:
         run_scenario(warm, out_dir, rerun="none")

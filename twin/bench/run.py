@@ -101,7 +101,7 @@ class ThreadCPU:
         self._last: dict[str, tuple[str, float]] = {}
         self._names: dict[str, str] = {}
         self._stop = threading.Event()
-        self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self._tick = 100
         self._process_cpu_s = 0.0
 
     def _read(self) -> dict[str, tuple[str, float]]:
@@ -130,6 +130,7 @@ class ThreadCPU:
 
     def __enter__(self) -> ThreadCPU:
         if os.path.isdir("/proc/self/task"):
+            self._tick = os.sysconf("SC_CLK_TCK")  # the unit of /proc's utime and stime
             self._process_cpu_s = _own_cpu_s()
             self._start = {tid: cpu for tid, (_, cpu) in self._read().items()}
             self._thread = threading.Thread(target=self._loop, name="twin-bench-threads", daemon=True)
