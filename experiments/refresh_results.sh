@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Re-make every committed result under experiments/results/ from the checked-out revision.
 # Run it on a clean tree (each file records the revision and whether the tree was clean) and
-# leave the tree alone while it runs; then commit experiments/results/. About 40 minutes on
+# leave the tree alone while it runs; then commit experiments/results/. About 45 minutes on
 # two cores, plus about 40 for the cohort's surface tables and 10 for the long run. Usage: bash experiments/refresh_results.sh [python]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,3 +28,4 @@ twin bench surface --out "$results/bench_surface.json"
 twin bench long-run --out "$results/bench_long_run.json"
 twin bench run --out "$results/bench_run.json"
 "$py" experiments/profile_run.py --seconds 6 --out "$results"
+"$py" experiments/realtime_levers.py --out "$results"

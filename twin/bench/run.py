@@ -159,7 +159,9 @@ def _own_cpu_s() -> float:
     return t.user + t.system
 
 
-def _one_run(scenario, out_dir: Path, parallel: bool) -> dict:
+def timed_run(scenario, out_dir: Path, parallel: bool) -> dict:
+    """One run of `scenario` into out_dir (Rerun saving): its wall and CPU time (this process,
+    its children apart, and by thread), the stage clock's totals and its metrics.json."""
     from twin.run import PipelineError, run_scenario
     from twin.stages import CLOCK
 
@@ -203,13 +205,13 @@ def bench_run(scenario_path: Path, seconds: float | None = None, serial: bool = 
     bare_step_ms = _bare_step_ms(sc)
     with tempfile.TemporaryDirectory(prefix="twin-bench-run-", dir=work_dir) as tmp:
         run_dir = Path(tmp) / "run"
-        main = _one_run(sc, run_dir, parallel=sc.scenario.parallel)
+        main = timed_run(sc, run_dir, parallel=sc.scenario.parallel)
         peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         sizes = {f"{name}_bytes": _size(run_dir / name)
                  for name in ("recording.rrd", "gt.npz", "gt.zarr", "estimates.npz", "metrics.json")}
         status = (run_dir / "status").read_text().strip()
         reference_after_ms = reference_numpy_ms()
-        other = _one_run(sc, Path(tmp) / "serial", parallel=not sc.scenario.parallel) if serial else None
+        other = timed_run(sc, Path(tmp) / "serial", parallel=not sc.scenario.parallel) if serial else None
     reference_ms = min(reference_before_ms, reference_after_ms)
     metrics = main["metrics"]
     surface, xray = metrics.get("surface", {}), metrics.get("xray", {})
