@@ -14,7 +14,7 @@ The physics timestep is not a lever at the default drive: its explicit criticall
 spring (twin.phantom.sim) is stable only for 2 pi drive_hz timestep_s <= 0.83, and the default
 (12 Hz, 10 ms) is at 0.75.
 
-Run: `python experiments/realtime_levers.py [--seconds S] [--out DIR]` (about 5 minutes on a
+Run: `python experiments/realtime_levers.py [--seconds S] [--out DIR]` (about 7 minutes on a
 2-core machine); writes OUT/realtime_levers.json and OUT/realtime_levers.md.
 """
 
@@ -39,6 +39,7 @@ SCENE = ROOT / "scenes" / "regular.toml"
 VARIANTS: dict[str, dict[str, float]] = {
     "default": {},
     "kinect 15 Hz": {"kinect.rate_hz": 15.0},
+    "surface 15 Hz": {"surface.rate_hz": 15.0},
     "no faithful checks": {"surface.check_every_s": 0.0},
     "X-ray 2.5 Hz": {"xray.rate_hz": 2.5},
     "kinect 15 Hz, no checks": {"kinect.rate_hz": 15.0, "surface.check_every_s": 0.0},
