@@ -1,7 +1,8 @@
 """What each lever that changes what is simulated buys in speed, and what it costs in the results.
 
 Issue 16 asks for 1x real time on two cores for `scenes/regular.toml`; the default run needs
-about 68 CPU-s for 20 s simulated where two cores give 40 (experiments/results/bench_run.json).
+more CPU time for 20 s simulated than two cores give in 20 s (40 CPU-s; `cpu_s` in
+experiments/results/bench_run.json).
 What is left to cut changes what the twin simulates or measures, which is the user's choice;
 this experiment gives that choice its numbers. Each variant is the default scenario with a few
 keys overridden, run once as `twin run` runs it (parallel lanes, Rerun saving) in this process
