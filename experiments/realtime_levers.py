@@ -84,7 +84,7 @@ def _tumor_vs_default_mm(gt: Path, default_gt: Path) -> float:
         return float(np.linalg.norm(a["tumor_center_m"] - b["tumor_center_m"], axis=1).max() * 1e3)
 
 
-def _variant_run(name: str, overrides: dict, seconds: float | None, run_dir: Path, default_gt: Path | None) -> dict:
+def _variant_run(overrides: dict, seconds: float | None, run_dir: Path, default_gt: Path | None) -> dict:
     """One timed run of a variant: its times, the yardstick just before it, and what it reads off."""
     keys = dict(overrides)
     if seconds is not None:
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
         for round_ in range(args.repeats):  # rounds, so that a machine's drift falls on every variant alike
             for k, (name, overrides) in enumerate(VARIANTS.items()):
                 run_dir = Path(tmp) / f"round{round_}-{k}"
-                runs[name].append(_variant_run(name, overrides, args.seconds, run_dir, default_gt))
+                runs[name].append(_variant_run(overrides, args.seconds, run_dir, default_gt))
                 default_gt = default_gt or run_dir / "gt.npz"
                 print(f"{name}: {runs[name][-1]['simulated_s'] / runs[name][-1]['wall_s']:.2f}x", flush=True)
         rows = [_row(name, VARIANTS[name], runs[name]) for name in VARIANTS]
